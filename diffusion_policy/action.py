@@ -1,0 +1,353 @@
+"""The one action interface of ChicGrasp: ``[x, y, z, g_L, g_R]``.
+
+Position is the end-effector (TCP) position in the robot base frame, metres; ``g_L``/``g_R`` are
+the left/right jaw bits, 1 = closed. Datasets store it, policies predict it, both cells execute it.
+This module owns the layout, jaw thresholding, stable-grasp detection, the workspace clamp and the
+scripted rehang trajectory; it must stay pure (no I/O, no device or simulator imports).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import numpy as np
+
+ACTION_DIM = 5
+POS = slice(0, 3)  # x, y, z in the robot base frame, metres
+JAWS = slice(3, 5)  # g_L, g_R
+JAW_LEFT = 3
+JAW_RIGHT = 4
+ACTION_NAMES = ("x", "y", "z", "g_L", "g_R")
+
+JAW_FORMS = ("logit", "normalized", "prob", "bit")
+
+
+def _xp(a):
+    """numpy or torch namespace for ``a`` (torch imported lazily: the real stack may not need it)."""
+    if isinstance(a, np.ndarray) or np.isscalar(a):
+        return np
+    import torch
+
+    if isinstance(a, torch.Tensor):
+        return torch
+    raise TypeError(f"expected a numpy array or torch tensor, got {type(a).__name__}")
+
+
+def split_action(action):
+    """``(..., 5) -> (pos (..., 3), jaws (..., 2))``; works on numpy arrays and torch tensors."""
+    if action.shape[-1] != ACTION_DIM:
+        raise ValueError(f"action has last dimension {action.shape[-1]}, expected {ACTION_DIM} "
+                         f"({', '.join(ACTION_NAMES)})")
+    return action[..., POS], action[..., JAWS]
+
+
+def merge_action(pos, jaws):
+    """Inverse of :func:`split_action`."""
+    xp = _xp(pos)
+    if pos.shape[-1] != 3 or jaws.shape[-1] != 2:
+        raise ValueError(f"merge_action needs pos (...,3) and jaws (...,2), got {tuple(pos.shape)}"
+                         f" and {tuple(jaws.shape)}")
+    if xp is np:
+        return np.concatenate([pos, np.asarray(jaws, dtype=pos.dtype)], axis=-1)
+    return xp.cat([pos, jaws.to(pos.dtype)], dim=-1)
+
+
+def binarize_jaws(jaws, form: str = "logit"):
+    """Jaw values -> {0., 1.} of the same type and dtype (1 = closed).
+
+    ``logit``: the paper's rule ``sigmoid(g) > 0.5``, i.e. ``g > 0``. ``normalized``: the
+    LinearNormalizer maps bit 0 -> -1 and 1 -> +1, so the rule is again ``g > 0``. ``prob``:
+    ``g > 0.5``. ``bit``: raw 0/1 values (e.g. from a teleop device), thresholded at 0.5.
+    """
+    if form not in JAW_FORMS:
+        raise ValueError(f"unknown jaw form {form!r}; use one of {JAW_FORMS}")
+    threshold = 0.0 if form in ("logit", "normalized") else 0.5
+    closed = jaws > threshold
+    xp = _xp(jaws)
+    if xp is np:
+        dtype = jaws.dtype if np.issubdtype(np.asarray(jaws).dtype, np.floating) else np.float32
+        return np.asarray(closed, dtype=dtype)
+    return closed.to(jaws.dtype if jaws.is_floating_point() else xp.float32)
+
+
+def binarize_action(action, form: str = "logit"):
+    """Copy of ``action`` with its jaw dimensions binarized (position untouched)."""
+    xp = _xp(action)
+    out = action.copy() if xp is np else action.clone()
+    out[..., JAWS] = binarize_jaws(action[..., JAWS], form)
+    return out
+
+
+class StableGraspDetector:
+    """Fires once both jaws have been commanded closed for ``k`` consecutive control steps.
+
+    The paper's switch from the learned pick to the scripted rehang (k = 3). Any step with either
+    jaw open resets the count. Feed it binarized commands, one control step at a time.
+    """
+
+    def __init__(self, k: int = 3):
+        if k < 1:
+            raise ValueError(f"StableGraspDetector needs k >= 1, got {k}")
+        self.k = int(k)
+        self.count = 0
+
+    def reset(self) -> None:
+        self.count = 0
+
+    @property
+    def fired(self) -> bool:
+        return self.count >= self.k
+
+    def update(self, jaws: Sequence[float]) -> bool:
+        """Register one step's commanded jaw bits ``(g_L, g_R)``; True once stable."""
+        both_closed = bool(jaws[0] > 0.5 and jaws[1] > 0.5)
+        self.count = self.count + 1 if both_closed else 0
+        return self.fired
+
+    def first_fire_index(self, actions: np.ndarray) -> int | None:
+        """Feed a chunk of (binarized) actions; index of the step at which it fires, else None.
+
+        The state carries over, so a chunk boundary does not restart the count.
+        """
+        for i, a in enumerate(np.asarray(actions)):
+            if self.update(a[JAWS]):
+                return i
+        return None
+
+
+@dataclass
+class ClampReport:
+    """What :meth:`WorkspaceBox.clamp` changed, cumulative over calls."""
+
+    n_calls: int = 0
+    n_box_clamped: int = 0  # targets moved back inside the box
+    n_step_limited: int = 0  # targets shortened to the maximum step
+    n_rejected: int = 0  # non-finite targets replaced by the previous position
+
+    def as_dict(self) -> dict:
+        return dict(n_calls=self.n_calls, n_box_clamped=self.n_box_clamped,
+                    n_step_limited=self.n_step_limited, n_rejected=self.n_rejected)
+
+
+class WorkspaceBox:
+    """Axis-aligned workspace box (base frame, metres) and maximum step per control cycle.
+
+    ``clamp(target, previous)`` returns a safe position target: non-finite targets hold
+    ``previous``; the step from ``previous`` is limited to ``max_step_m`` (Euclidean); the result
+    is clipped into the box. Counts of what was changed accumulate in ``report``.
+    """
+
+    def __init__(self, low_m: Sequence[float], high_m: Sequence[float],
+                 max_step_m: float | None = None):
+        self.low = np.asarray(low_m, dtype=np.float64).reshape(3)
+        self.high = np.asarray(high_m, dtype=np.float64).reshape(3)
+        if not np.all(self.low < self.high):
+            raise ValueError(f"workspace box needs low < high on every axis, got low={self.low}, "
+                             f"high={self.high}")
+        if max_step_m is not None and max_step_m <= 0:
+            raise ValueError(f"max_step_m must be positive, got {max_step_m}")
+        self.max_step_m = max_step_m
+        self.report = ClampReport()
+
+    def contains(self, pos, tol: float = 1e-9) -> bool:
+        pos = np.asarray(pos, dtype=np.float64)
+        return bool(np.all(pos >= self.low - tol) and np.all(pos <= self.high + tol))
+
+    def clamp(self, target, previous=None) -> np.ndarray:
+        target = np.asarray(target, dtype=np.float64).reshape(3)
+        self.report.n_calls += 1
+        if not np.all(np.isfinite(target)):
+            self.report.n_rejected += 1
+            if previous is None:
+                return np.clip(np.where(np.isfinite(target), target, self.low), self.low, self.high)
+            return np.clip(np.asarray(previous, dtype=np.float64).reshape(3), self.low, self.high)
+        out = target
+        if previous is not None and self.max_step_m is not None:
+            prev = np.asarray(previous, dtype=np.float64).reshape(3)
+            step = out - prev
+            dist = float(np.linalg.norm(step))
+            if dist > self.max_step_m:
+                out = prev + step * (self.max_step_m / dist)
+                self.report.n_step_limited += 1
+        clipped = np.clip(out, self.low, self.high)
+        if not np.array_equal(clipped, out):
+            self.report.n_box_clamped += 1
+        return clipped
+
+    def clamp_action(self, action, previous_pos=None) -> np.ndarray:
+        """Clamp the position part of one 5-D action; jaws are binarized as bits."""
+        action = np.asarray(action, dtype=np.float64).reshape(ACTION_DIM)
+        out = action.copy()
+        out[POS] = self.clamp(action[POS], previous_pos)
+        jaws = np.where(np.isfinite(action[JAWS]), action[JAWS], 0.0)
+        out[JAWS] = binarize_jaws(jaws, "bit")
+        return out
+
+
+# ----------------------------------------------------------------------------------------------
+# Scripted rehang
+# ----------------------------------------------------------------------------------------------
+
+REHANG_WAYPOINT_NAMES = ("lift", "retreat", "transfer", "approach", "hook", "release", "withdraw")
+
+
+@dataclass
+class RehangConfig:
+    """Geometry and limits of the scripted lift-and-rehang segment (base frame, metres, seconds).
+
+    Waypoints, with ``g`` the grasp position and ``s`` the shackle hook position (where the
+    TCP holds the legs when they sit in the shackle slots):
+
+    1. ``lift``      g + (0, 0, lift_m): straight up, clear of the table (>= 50 mm, the paper's
+                     success height), slow, so a slip shows here and not mid-transfer.
+    2. ``retreat``   up to ``transfer_z_m`` above the grasp: the hanging bird clears the table edge.
+    3. ``transfer``  across at ``transfer_z_m`` to ``approach_offset_m`` before the shackle.
+    4. ``approach``  to the same offset at hook height + ``hook_clearance_m``: legs above slots.
+    5. ``hook``      onto ``s``: the legs drop into the shackle slots.
+    6. ``release``   at ``s``, both jaws open; held for ``release_dwell_s`` so the valves vent.
+    7. ``withdraw``  back along the approach offset and up by ``withdraw_up_m``, jaws open.
+
+    Each segment is a straight line with a rest-to-rest trapezoidal speed profile under
+    ``max_speed_mps`` / ``max_accel_mps2`` (the lift uses ``lift_speed_mps``).
+    """
+
+    shackle_pos_m: Sequence[float] = (0.35, -0.45, 0.75)
+    lift_m: float = 0.12
+    transfer_z_m: float = 0.75
+    approach_offset_m: Sequence[float] = (0.0, 0.12, 0.0)
+    hook_clearance_m: float = 0.06
+    withdraw_up_m: float = 0.08
+    release_dwell_s: float = 0.6
+    max_speed_mps: float = 0.25
+    lift_speed_mps: float = 0.08
+    max_accel_mps2: float = 0.5
+
+    def __post_init__(self):
+        if self.lift_m < 0.05:
+            raise ValueError(f"rehang lift_m={self.lift_m} is below the 50 mm success lift; "
+                             "set rehang.lift_m >= 0.05")
+        for name in ("max_speed_mps", "lift_speed_mps", "max_accel_mps2"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"rehang.{name} must be positive, got {getattr(self, name)}")
+
+
+def trapezoid_duration(dist_m: float, v_max: float, a_max: float) -> float:
+    """Rest-to-rest time over ``dist_m`` with speed and acceleration limits (triangular if short)."""
+    if dist_m <= 0:
+        return 0.0
+    d_ramp = v_max * v_max / a_max  # distance to accelerate to v_max and brake again
+    if dist_m <= d_ramp:
+        return 2.0 * np.sqrt(dist_m / a_max)
+    return dist_m / v_max + v_max / a_max
+
+
+def trapezoid_progress(t: np.ndarray, dist_m: float, v_max: float, a_max: float) -> np.ndarray:
+    """Distance covered at times ``t`` (s, from the segment start) under the same profile."""
+    t = np.asarray(t, dtype=np.float64)
+    if dist_m <= 0:
+        return np.zeros_like(t)
+    T = trapezoid_duration(dist_m, v_max, a_max)
+    t = np.clip(t, 0.0, T)
+    v_peak = min(v_max, np.sqrt(dist_m * a_max))
+    t_acc = v_peak / a_max
+    s = np.where(
+        t < t_acc, 0.5 * a_max * t * t,
+        np.where(t <= T - t_acc, 0.5 * a_max * t_acc ** 2 + v_peak * (t - t_acc),
+                 dist_m - 0.5 * a_max * (T - t) ** 2))
+    return np.minimum(s, dist_m)
+
+
+class RehangTrajectory:
+    """The paper's scripted 7-waypoint lift-and-rehang, as timed 5-D targets.
+
+    ``waypoints`` is (7, 5): position + jaw bits per waypoint (closed through ``hook``, open from
+    ``release``). ``sample(dt_s)`` gives ``(times_s, actions)`` starting after ``t = 0`` (the grasp
+    pose is where the robot already is) and ending exactly on the last waypoint.
+    """
+
+    def __init__(self, grasp_pos_m: Sequence[float], config: RehangConfig | None = None,
+                 start_jaws: Sequence[float] = (1.0, 1.0)):
+        self.config = cfg = config or RehangConfig()
+        g = np.asarray(grasp_pos_m, dtype=np.float64).reshape(3)
+        if not np.all(np.isfinite(g)):
+            raise ValueError(f"rehang grasp position is not finite: {g}")
+        s = np.asarray(cfg.shackle_pos_m, dtype=np.float64).reshape(3)
+        off = np.asarray(cfg.approach_offset_m, dtype=np.float64).reshape(3)
+        lift = g + np.array([0.0, 0.0, cfg.lift_m])
+        z_transfer = max(cfg.transfer_z_m, lift[2])
+        retreat = np.array([g[0], g[1], z_transfer])
+        transfer = np.array([s[0] + off[0], s[1] + off[1], z_transfer])
+        approach = s + off + np.array([0.0, 0.0, cfg.hook_clearance_m])
+        hook = s.copy()
+        release = s.copy()
+        withdraw = s + off + np.array([0.0, 0.0, cfg.withdraw_up_m])
+        pos = np.stack([lift, retreat, transfer, approach, hook, release, withdraw])
+        jaws = np.array([[1, 1]] * 5 + [[0, 0]] * 2, dtype=np.float64)
+        self.grasp_pos = g
+        self.start_jaws = np.asarray(start_jaws, dtype=np.float64)
+        self.waypoints = np.concatenate([pos, jaws], axis=1)
+        self.names = REHANG_WAYPOINT_NAMES
+        self._segments = self._time_segments()
+
+    def _time_segments(self):
+        cfg = self.config
+        segs, t0, prev = [], 0.0, self.grasp_pos
+        for i, wp in enumerate(self.waypoints):
+            dist = float(np.linalg.norm(wp[POS] - prev))
+            v = cfg.lift_speed_mps if i == 0 else cfg.max_speed_mps
+            dur = trapezoid_duration(dist, v, cfg.max_accel_mps2)
+            if self.names[i] == "release":
+                dur = max(dur, cfg.release_dwell_s)
+            segs.append((t0, dur, prev.copy(), wp, dist, v))
+            t0 += dur
+            prev = wp[POS]
+        return segs
+
+    @property
+    def duration_s(self) -> float:
+        t0, dur = self._segments[-1][:2]
+        return t0 + dur
+
+    @property
+    def waypoint_times_s(self) -> np.ndarray:
+        return np.array([t0 + dur for t0, dur, *_ in self._segments])
+
+    def at(self, t_s) -> np.ndarray:
+        """Targets ``(len(t), 5)`` at times ``t_s`` (s since the grasp); clamps past the end."""
+        t = np.atleast_1d(np.asarray(t_s, dtype=np.float64))
+        out = np.empty((t.size, ACTION_DIM))
+        out[:, POS] = self.grasp_pos
+        out[:, JAWS] = self.start_jaws
+        for t0, dur, p0, wp, dist, v in self._segments:
+            m = t >= t0
+            if not m.any():
+                continue
+            if dist > 0:
+                s = trapezoid_progress(t[m] - t0, dist, v, self.config.max_accel_mps2)
+                out[m, POS] = p0 + (wp[POS] - p0) * (s / dist)[:, None]
+            else:
+                out[m, POS] = wp[POS]
+            out[m, JAWS] = wp[JAWS]
+        return out
+
+    def sample(self, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
+        """``(times_s (N,), actions (N, 5))`` every ``dt_s`` after the grasp, last on the end."""
+        if dt_s <= 0:
+            raise ValueError(f"rehang sample dt_s must be positive, got {dt_s}")
+        n = int(np.ceil(self.duration_s / dt_s - 1e-9))
+        times = dt_s * np.arange(1, max(n, 1) + 1)
+        times[-1] = max(times[-1], self.duration_s)
+        return times, self.at(times)
+
+
+@dataclass
+class ActionSpaceConfig:
+    """Workspace and rate limits of one cell (sim or real), from the task config."""
+
+    workspace_low_m: Sequence[float] = (0.2, -0.7, 0.0)
+    workspace_high_m: Sequence[float] = (1.0, 0.7, 1.0)
+    max_step_m: float = 0.05
+    rehang: RehangConfig = field(default_factory=RehangConfig)
+
+    def box(self) -> WorkspaceBox:
+        return WorkspaceBox(self.workspace_low_m, self.workspace_high_m, self.max_step_m)

@@ -1,0 +1,55 @@
+"""ChicGrasp: imitation learning for dual-leg chicken carcass grasping and rehanging."""
+from setuptools import find_packages, setup
+
+# Versions are the ones checked to work together on Python 3.11 (see README, "Environment").
+# robosuite 1.5.2 breaks on mujoco>=3.10 and pins mink==0.0.5, which needs numpy<2.
+INSTALL_REQUIRES = [
+    "numpy==1.26.4",
+    "torch==2.14.1",
+    "torchvision==0.29.1",
+    "hydra-core>=1.3,<1.4",
+    "omegaconf>=2.3,<2.4",
+    "zarr>=3,<4",
+    "numcodecs>=0.13",
+    "diffusers>=0.30",
+    "safetensors>=0.4",
+    "einops>=0.7",
+    "wandb>=0.17",
+    "opencv-python-headless>=4.8",
+    "robosuite==1.5.2",
+    "mujoco>=3.3,<3.10",
+    "tqdm>=4.60",
+    "matplotlib>=3.7",
+    "imageio>=2.30",
+    "imageio-ffmpeg>=0.4.9",
+    "pyyaml>=6",
+    "accelerate>=1.0",
+    "hydra-joblib-launcher>=1.2",
+    "hydra-submitit-launcher>=1.2",
+]
+
+EXTRAS = {
+    "real": [
+        "ur-rtde>=1.6,<1.7",
+        "pyrealsense2>=2.54",
+        "pyspacemouse>=2.0",
+        "pyserial>=3.5",
+    ],
+    "dev": [
+        "pytest>=8",
+        "pytest-timeout>=2.3",
+        "pyserial>=3.5",
+    ],
+}
+
+setup(
+    name="chicgrasp",
+    version="0.1.0",
+    description="Imitation learning for grasping chicken carcasses by both legs and rehanging them",
+    packages=find_packages(include=["diffusion_policy", "diffusion_policy.*"]),
+    python_requires=">=3.11,<3.12",
+    install_requires=INSTALL_REQUIRES,
+    extras_require=EXTRAS,
+    include_package_data=True,
+    package_data={"diffusion_policy": ["env/sim/assets/**/*", "env/sim/config/**/*"]},
+)
