@@ -1,0 +1,38 @@
+# Diffusion policy with a conditional 1-D U-Net (image or low-dim: shape_meta decides).
+# Needs from the including config: shape_meta, horizon, n_obs_steps, n_action_steps.
+_target_: diffusion_policy.policy.diffusion_unet.DiffusionUnetPolicy
+shape_meta: ${shape_meta}
+horizon: ${horizon}
+n_obs_steps: ${n_obs_steps}
+n_action_steps: ${n_action_steps}
+
+# DDPM training / DDIM inference (diffusers schedulers)
+num_train_timesteps: 100
+num_inference_steps: 16
+inference_scheduler: ddim  # ddim | ddpm (ddpm samples all num_train_timesteps)
+beta_schedule: squaredcos_cap_v2
+beta_start: 0.0001
+beta_end: 0.02
+prediction_type: epsilon
+clip_sample: true
+
+# conditional U-Net
+down_dims: [256, 512, 1024]
+kernel_size: 5
+n_groups: 8
+diffusion_step_embed_dim: 128
+cond_predict_scale: true
+
+# observation encoder (rgb keys; ignored for low-dim shape_meta)
+crop_shape: [84, 84]
+share_rgb_model: false
+num_keypoints: 32
+feature_dim: 64
+
+# ablation: separate jaw head trained with BCE on the same features (U-Net then diffuses x, y, z)
+jaw_head: false
+jaw_head_hidden: 512
+jaw_loss_weight: 1.0
+
+# precompute FiLM per call + cached schedule (same math as the per-step path)
+fast_inference: true

@@ -1,0 +1,232 @@
+"""Policies (diffusion U-Net, IBC, LSTM-GMM): they learn, keep the action contract, survive a
+state_dict round trip and reject batches that disagree with shape_meta. Tiny models, seconds each."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from hydra.utils import instantiate
+from omegaconf import OmegaConf
+
+from diffusion_policy.common.normalizer import LinearNormalizer, SingleFieldLinearNormalizer
+from diffusion_policy.model.diffusion.ema import EMAModel
+from diffusion_policy.model.vision.obs_encoder import ObsEncoder, ShapeMetaError
+from diffusion_policy.policy.base import Policy
+from diffusion_policy.policy.diffusion_unet import DiffusionUnetPolicy
+
+CONFIG_DIR = Path(__file__).resolve().parents[1] / "config" / "policy"
+
+LOWDIM_META = {"obs": {"robot_joint_pos": {"shape": [6], "type": "low_dim"},
+                       "jaw_state": {"shape": [2], "type": "low_dim"}},
+               "action": {"shape": [5]}}
+IMAGE_META = {"obs": {"left_rgb": {"shape": [3, 24, 24], "type": "rgb"},
+                      "right_rgb": {"shape": [3, 24, 24], "type": "rgb"},
+                      "robot_joint_pos": {"shape": [6], "type": "low_dim"}},
+              "action": {"shape": [5]}}
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def synthetic_batch(shape_meta, batch_size=8, steps=16, seed=0):
+    """Observations with a deterministic action target per sample (jaws close half-way)."""
+    g = torch.Generator().manual_seed(seed)
+    obs = {}
+    for key, spec in shape_meta["obs"].items():
+        shape = (batch_size, steps, *spec["shape"])
+        obs[key] = torch.rand(shape, generator=g) if spec["type"] == "rgb" else torch.randn(shape, generator=g)
+    t = torch.linspace(0, 1, steps)
+    start = torch.randn(batch_size, 1, 3, generator=g) * 0.1 + torch.tensor([0.5, 0.0, 0.3])
+    pos = start + t[None, :, None] * torch.tensor([0.0, 0.1, -0.2])
+    close = (t[None, :] > torch.rand(batch_size, 1, generator=g) * 0.6 + 0.2).float()
+    jaws = torch.stack([close, close], dim=-1)
+    return {"obs": obs, "action": torch.cat([pos, jaws], dim=-1)}
+
+
+def fit_normalizer(batch, shape_meta):
+    n = LinearNormalizer()
+    low = {k: v for k, v in batch["obs"].items() if shape_meta["obs"][k]["type"] == "low_dim"}
+    n.fit({"action": batch["action"], **low}, fixed_ranges={"action": {3: (0, 1), 4: (0, 1)}})
+    for k, spec in shape_meta["obs"].items():
+        if spec["type"] == "rgb":
+            n[k] = SingleFieldLinearNormalizer.create_image()
+    return n
+
+
+def train(policy, batch, steps, lr=3e-3):
+    opt = torch.optim.AdamW(policy.parameters(), lr=lr)
+    policy.train()
+    losses = []
+    for _ in range(steps):
+        loss, log = policy.compute_loss(batch)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(float(loss.detach()))
+    policy.eval()
+    return losses
+
+
+def obs_window(batch, n):
+    return {k: v[:, :n] for k, v in batch["obs"].items()}
+
+
+def tiny_diffusion(shape_meta=LOWDIM_META, **kw):
+    args = dict(down_dims=[32, 64], diffusion_step_embed_dim=32, num_inference_steps=8,
+                crop_shape=[20, 20])
+    args.update(kw)
+    return DiffusionUnetPolicy(shape_meta, **args)
+
+
+# ---------------------------------------------------------------------------- diffusion
+def test_diffusion_lowdim_overfits_and_keeps_action_contract():
+    torch.manual_seed(0)
+    batch = synthetic_batch(LOWDIM_META)
+    policy = tiny_diffusion()
+    policy.set_normalizer(fit_normalizer(batch, LOWDIM_META))
+    assert isinstance(policy, Policy)
+    losses = train(policy, batch, 300)
+    assert np.mean(losses[-20:]) < np.mean(losses[:10]) / 3, (np.mean(losses[:10]), np.mean(losses[-20:]))
+    out = policy.predict_action(obs_window(batch, 2))
+    assert out["action"].shape == (8, 8, 5) and out["action_pred"].shape == (8, 16, 5)
+    assert set(out["action"][..., 3:].unique().tolist()) <= {0.0, 1.0}
+    # the executed chunk is action_pred[n_obs_steps-1 : +n_action_steps] with jaws thresholded
+    torch.testing.assert_close(out["action"][..., :3], out["action_pred"][:, 1:9, :3])
+    assert torch.equal(out["action"][..., 3:], (out["action_pred"][:, 1:9, 3:] > 0.5).float())
+    # outputs are ordinary tensors the caller may edit
+    out["action"][0, 0, 0] = 0.0
+
+
+def test_diffusion_image_fast_sampling_matches_per_step_path_and_state_roundtrip():
+    torch.manual_seed(0)
+    batch = synthetic_batch(IMAGE_META, batch_size=4)
+    policy = tiny_diffusion(IMAGE_META, share_rgb_model=True)
+    policy.set_normalizer(fit_normalizer(batch, IMAGE_META))
+    train(policy, batch, 3)
+    obs = obs_window(batch, 2)
+    torch.manual_seed(1)
+    fast = policy.predict_action(obs)
+    policy.fast_inference = False
+    torch.manual_seed(1)
+    ref = policy.predict_action(obs)
+    torch.testing.assert_close(fast["action_pred"], ref["action_pred"], atol=1e-4, rtol=1e-4)
+    policy.fast_inference = True
+
+    clone = tiny_diffusion(IMAGE_META, share_rgb_model=True)  # fresh: no normalizer fitted
+    clone.load_state_dict(policy.state_dict())
+    clone.eval()
+    torch.manual_seed(2)
+    a = policy.predict_action(obs)
+    torch.manual_seed(2)
+    b = clone.predict_action(obs)
+    assert torch.equal(a["action_pred"], b["action_pred"]) and torch.equal(a["action"], b["action"])
+
+
+def test_diffusion_jaw_head_ablation_learns_jaws_with_bce():
+    torch.manual_seed(0)
+    batch = synthetic_batch(LOWDIM_META)
+    policy = tiny_diffusion(jaw_head=True, jaw_head_hidden=64)
+    policy.set_normalizer(fit_normalizer(batch, LOWDIM_META))
+    assert policy.model.final_conv[-1].out_channels == 3  # the U-Net diffuses x, y, z only
+    _, log0 = policy.compute_loss(batch)
+    train(policy, batch, 200)
+    _, log1 = policy.compute_loss(batch)
+    assert log1["jaw_bce"] < log0["jaw_bce"] / 3
+    out = policy.predict_action(obs_window(batch, 2))
+    assert torch.equal(out["action"][..., 3:], (out["action_pred"][:, 1:9, 3:] > 0.5).float())
+    accuracy = (out["action"][..., 3:] == batch["action"][:, 1:9, 3:]).float().mean()
+    assert accuracy > 0.9
+
+
+# ---------------------------------------------------------------------------- encoder, errors
+def test_encoder_groupnorm_only_crops_and_shared_trunk():
+    meta = {"obs": {"a_rgb": {"shape": [3, 72, 72], "type": "rgb"}, "b_rgb": {"shape": [3, 72, 72], "type": "rgb"},
+                    "q": {"shape": [6], "type": "low_dim"}}, "action": {"shape": [5]}}
+    shared = ObsEncoder(meta, crop_shape=[64, 64], share_rgb_model=True)
+    separate = ObsEncoder(meta, crop_shape=[64, 64], share_rgb_model=False)
+    for enc in (shared, separate):
+        mods = list(enc.modules())
+        assert not any(isinstance(m, torch.nn.modules.batchnorm._BatchNorm) for m in mods)
+        norms = [m for m in mods if isinstance(m, torch.nn.GroupNorm)]
+        assert norms and all(m.num_groups == m.num_channels // 16 for m in norms)
+        assert enc.out_dim == 2 * 64 + 6
+    assert len(shared.trunks) == 1 and len(separate.trunks) == 2
+    obs = {"a_rgb": torch.rand(3, 3, 72, 72), "b_rgb": torch.rand(3, 3, 72, 72), "q": torch.randn(3, 6)}
+    shared.eval()
+    assert torch.equal(shared(obs), shared(obs))  # centre crop: deterministic
+    shared.train()
+    torch.manual_seed(0)
+    f1 = shared(obs)
+    torch.manual_seed(1)
+    assert not torch.allclose(f1, shared(obs))  # random crop in training
+    assert f1.shape == (3, 134) and torch.equal(f1[:, 128:], obs["q"])
+
+
+@pytest.mark.parametrize("mutate, words", [
+    (lambda o: o.update(unknown_rgb=o["left_rgb"]), "unknown_rgb"),
+    (lambda o: o.pop("right_rgb"), "right_rgb"),
+    (lambda o: o.update(left_rgb=o["left_rgb"][..., :20, :20]), "left_rgb"),
+    (lambda o: o.update(robot_joint_pos=o["robot_joint_pos"][..., :5]), "robot_joint_pos"),
+])
+def test_batch_that_disagrees_with_shape_meta_is_one_clear_error(mutate, words):
+    batch = synthetic_batch(IMAGE_META, batch_size=2)
+    policy = tiny_diffusion(IMAGE_META)
+    policy.set_normalizer(fit_normalizer(batch, IMAGE_META))
+    mutate(batch["obs"])
+    for call in (lambda: policy.compute_loss(batch), lambda: policy.predict_action(obs_window(batch, 2))):
+        with pytest.raises(ShapeMetaError, match=words) as err:
+            call()
+        assert "shape_meta" in str(err.value) and "\n" not in str(err.value)
+
+
+def test_bad_shape_meta_is_rejected_at_construction():
+    with pytest.raises(ShapeMetaError, match="type"):
+        tiny_diffusion({"obs": {"x": {"shape": [3], "type": "depth"}}, "action": {"shape": [5]}})
+    with pytest.raises(ShapeMetaError, match="crop_shape"):
+        tiny_diffusion(IMAGE_META, crop_shape=[30, 30])
+    with pytest.raises(ShapeMetaError, match=r"\[5\]"):
+        tiny_diffusion({"obs": LOWDIM_META["obs"], "action": {"shape": [7]}})
+
+
+# ---------------------------------------------------------------------------- EMA
+def test_ema_warmup_decay_averages_and_state_roundtrip():
+    model = torch.nn.Linear(3, 2)
+    ema = EMAModel(model, power=0.75)
+    decays = []
+    for _ in range(4):
+        with torch.no_grad():
+            model.weight.add_(1.0)
+        ema.step(model)
+        decays.append(ema.decay)
+    expected = [0.0, 0.0] + [1 - (1 + s) ** -0.75 for s in (1, 2)]  # diffusion_policy: two warm steps
+    np.testing.assert_allclose(decays, expected)
+    assert ema.optimization_step == 4
+    assert not torch.allclose(ema.averaged_model.weight, model.weight)  # averaged, lags behind
+    other = EMAModel(torch.nn.Linear(3, 2))
+    other.load_state_dict(ema.state_dict())
+    other.averaged_model.load_state_dict(ema.averaged_model.state_dict())
+    assert other.optimization_step == 4 and other.decay == ema.decay
+    assert torch.equal(other.averaged_model.weight, ema.averaged_model.weight)
+
+
+# ---------------------------------------------------------------------------- hydra configs
+@pytest.mark.parametrize("name, overrides", [
+    ("diffusion_unet", {"down_dims": [32, 64], "diffusion_step_embed_dim": 32, "crop_shape": [20, 20]}),
+])
+def test_policy_config_group_instantiates(name, overrides):
+    policy_cfg = OmegaConf.load(CONFIG_DIR / f"{name}.yaml")
+    root = OmegaConf.create({"shape_meta": IMAGE_META, "horizon": 16, "n_obs_steps": 2, "n_action_steps": 8,
+                             "policy": policy_cfg})
+    root.policy = OmegaConf.merge(root.policy, overrides)
+    policy = instantiate(root.policy)
+    batch = synthetic_batch(IMAGE_META, batch_size=2)
+    policy.set_normalizer(fit_normalizer(batch, IMAGE_META))
+    loss, log = policy.compute_loss(batch)
+    assert torch.isfinite(loss) and "loss" in log
