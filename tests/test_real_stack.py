@@ -1,0 +1,287 @@
+"""The real-cell stack without hardware: UR10e controller on a faithful ur_rtde fake and on the sim
+cell, cameras, real cell, fault handling, demo_real.py / eval_real.py end to end on robot=sim."""
+import inspect
+import json
+import math
+import os
+import re
+import signal
+import time
+
+import numpy as np
+import pytest
+
+from diffusion_policy.common.shm_ring import SharedRing
+from diffusion_policy.env.real import fake_rtde
+from diffusion_policy.env.real.ur10e_controller import (
+    CMD_HOLD, CMD_KEEPALIVE, CMD_RECOVER, CMD_SCHEDULE, STATE_SPECS, STATUS_PROTECTIVE_STOP,
+    STATUS_WATCHDOG_HOLD, ControlLoop, MotionLimiter, RobotConfig, UR10eController,
+    WaypointInterpolator, make_backend)
+
+START = (0.55, 0.0, 0.45)
+
+
+def _cmds(*rows):
+    """A command batch as the queue returns it: rows of (code, pos, t)."""
+    return {"cmd": np.array([r[0] for r in rows], np.int64),
+            "pos": np.array([r[1] for r in rows], np.float64).reshape(-1, 3),
+            "t": np.array([r[2] for r in rows], np.float64)}
+
+
+NO_CMDS = _cmds()
+
+
+@pytest.fixture
+def loop_factory(tmp_path):
+    """An in-process control loop on the fake ur_rtde robot (same code the process runs)."""
+    made = []
+
+    def make(**overrides):
+        fake = dict(start_tcp_pose=(*START, math.pi, 0, 0), unlock_delay_s=0.2,
+                    record_path=str(tmp_path / "calls.json"))
+        fake.update(overrides.pop("fake", {}))
+        cfg = RobotConfig(backend="fake_rtde", ip=f"fake-{len(made)}", fake=fake,
+                          protective_stop_unlock_delay_s=0.2, **overrides)
+        backend = make_backend(cfg)
+        backend.connect()
+        ring = SharedRing.create(STATE_SPECS, 2048)
+        loop = ControlLoop(cfg, backend, ring)
+        made.append((backend, ring))
+        return loop, fake_rtde._ROBOTS[cfg.ip]
+
+    yield make
+    for backend, ring in made:
+        backend.close()
+        ring.close()
+
+
+KEEPALIVE = _cmds((CMD_KEEPALIVE, [0, 0, 0], 0.0))
+
+
+def run_cycles(loop, n, cmds=None, dt=0.004, keepalive=True):
+    """``n`` control cycles; like the real cell, keep the watchdog fed unless told not to."""
+    out = []
+    idle = KEEPALIVE if keepalive else NO_CMDS
+    for i in range(n):
+        loop.cycle(cmds if (cmds is not None and i == 0) else idle)
+        out.append(loop.limiter.pos.copy())
+        time.sleep(dt)
+    return np.array(out)
+
+
+def servo_calls(robot):
+    return [c for c in robot.calls if c[0] == "servoL"]
+
+
+# ------------------------------------------------------------------------------------------------
+# ur_rtde fake is faithful to the library it stands for
+# ------------------------------------------------------------------------------------------------
+
+def _pybind_arity(doc: str) -> int:
+    """Number of parameters after self in a pybind11 signature line."""
+    head = doc.strip().splitlines()[0]
+    params = head[head.index("(") + 1:head.rindex(")")]
+    params = re.sub(r"\[[^\]]*\]", "", params)  # default lists contain commas
+    return len([p for p in params.split(",") if p.strip()]) - 1
+
+
+@pytest.mark.parametrize("module,cls,methods", [
+    ("rtde_control", "RTDEControlInterface",
+     ["servoL", "servoStop", "initPeriod", "waitPeriod", "setPayload", "setTcp", "stopScript",
+      "disconnect", "reuploadScript", "isProgramRunning", "triggerProtectiveStop", "moveL"]),
+    ("rtde_receive", "RTDEReceiveInterface",
+     ["getActualQ", "getActualTCPPose", "getSafetyStatusBits", "isProtectiveStopped",
+      "getTimestamp", "disconnect"]),
+    ("dashboard_client", "DashboardClient",
+     ["connect", "unlockProtectiveStop", "closeSafetyPopup", "disconnect"]),
+])
+def test_fake_rtde_matches_the_real_ur_rtde_signatures(module, cls, methods):
+    real_mod = pytest.importorskip(module)
+    real, fake = getattr(real_mod, cls), getattr(fake_rtde, cls)
+    for name in methods + ["__init__"]:
+        doc = getattr(real, name).__doc__
+        if "Overloaded function" in doc:
+            doc = doc.split("\n2. ")[1]  # moveL: the pose overload is the one we use
+        n_fake = len(inspect.signature(getattr(fake, name)).parameters) - 1
+        assert _pybind_arity(doc) == n_fake, f"{cls}.{name}: real {doc.splitlines()[0]}"
+    # ur_rtde's servoL and setPayload are positional-only (pybind11 arg0..): so is the fake
+    robot = fake_rtde.install_fake_robot("sig-check")
+    c = fake_rtde.RTDEControlInterface("sig-check", 250.0)
+    with pytest.raises(TypeError):
+        c.servoL(pose=[0] * 6, speed=0.5, acceleration=0.5, time_s=0.004, lookahead_time=0.1,
+                 gain=300)
+    with pytest.raises(TypeError):
+        c.setPayload(4.0)  # both mass and cog are required
+    assert robot is fake_rtde._ROBOTS["sig-check"]
+    with pytest.raises(RuntimeError, match="Could not connect"):
+        fake_rtde.RTDEControlInterface("nobody-home", 250.0)
+
+
+def test_fake_robot_protective_stops_on_an_unlimited_jump():
+    """The fake enforces the jump check the controller's limiter exists for."""
+    fake_rtde.install_fake_robot("jumpy", fake_rtde.FakeURConfig(start_tcp_pose=(*START, 3.14, 0, 0)))
+    c = fake_rtde.RTDEControlInterface("jumpy", 250.0)
+    r = fake_rtde.RTDEReceiveInterface("jumpy")
+    assert c.servoL([0.55, 0.0, 0.44, 3.14, 0, 0], 0.5, 0.5, 0.004, 0.1, 300)
+    assert not c.servoL([0.85, 0.0, 0.44, 3.14, 0, 0], 0.5, 0.5, 0.004, 0.1, 300)
+    assert r.isProtectiveStopped() and r.getSafetyStatusBits() & fake_rtde.SAFETY_BIT_PROTECTIVE_STOP
+
+
+# ------------------------------------------------------------------------------------------------
+# Control loop behaviour (in-process, on the fake robot)
+# ------------------------------------------------------------------------------------------------
+
+def test_waypoint_is_reached_smoothly_with_fixed_top_down_orientation(loop_factory):
+    loop, robot = loop_factory()
+    goal = np.array([0.60, 0.05, 0.40])
+    path = run_cycles(loop, 250, _cmds((CMD_SCHEDULE, goal, time.time() + 0.3)))
+    assert np.allclose(path[-1], goal, atol=1e-3)
+    steps = np.linalg.norm(np.diff(path, axis=0), axis=1)
+    assert steps.max() <= loop.cfg.max_speed_mps * loop.cfg.dt_s + 1e-9
+    calls = servo_calls(robot)
+    assert len(calls) == 250
+    for _, _, (pose, speed, accel, dt, lookahead, gain) in calls:
+        assert np.allclose(pose[3:], [math.pi, 0, 0]) and dt == pytest.approx(0.004)
+        assert lookahead == loop.cfg.lookahead_s and gain == loop.cfg.gain
+    assert not robot.protective_stopped
+
+
+def test_payload_and_tcp_offset_from_config_are_set_before_servoing(loop_factory):
+    loop, robot = loop_factory(payload_kg=4.0, payload_cog_m=(0.0, 0.01, 0.09),
+                               tcp_offset=(0, 0, 0.23, 0, 0, 0))
+    run_cycles(loop, 3)
+    names = [c[0] for c in robot.calls]
+    assert names.index("setPayload") < names.index("servoL")
+    assert names.index("setTcp") < names.index("servoL")
+    assert robot.payload == (4.0, [0.0, 0.01, 0.09])
+    assert robot.tcp_offset == [0, 0, 0.23, 0, 0, 0]
+    assert robot.calls[0][2] == [robot.hostname, 250.0]  # RTDEControlInterface(ip, 250.0)
+
+
+@pytest.mark.parametrize("bad", [[np.nan, 0.0, 0.4], [0.5, np.inf, 0.4], [0.5, 0.0, 1e6]])
+def test_nan_inf_and_huge_targets_are_rejected_and_hold_position(loop_factory, bad, caplog):
+    loop, robot = loop_factory()
+    run_cycles(loop, 5)
+    here = loop.limiter.pos.copy()
+    path = run_cycles(loop, 20, _cmds((CMD_SCHEDULE, bad, time.time() + 0.1)))
+    assert loop.n_rejected == 1
+    assert np.allclose(path, here, atol=1e-12)
+    assert all(np.all(np.isfinite(c[2][0])) for c in servo_calls(robot))
+    assert "rejected target" in caplog.text
+    state = loop.ring.get_last()
+    assert state["n_rejected"] == 1
+
+
+def test_target_jump_is_rate_limited_and_never_trips_the_robot(loop_factory):
+    loop, robot = loop_factory(max_speed_mps=0.25, max_accel_mps2=1.0)
+    jump = np.array([0.85, 0.3, 0.45])  # 0.42 m away, "now"
+    path = run_cycles(loop, 60, _cmds((CMD_SCHEDULE, jump, time.time() + 0.005)))
+    steps = np.linalg.norm(np.diff(path, axis=0), axis=1)
+    assert steps.max() <= 0.25 * 0.004 + 1e-9
+    accel = np.abs(np.diff(steps)) / 0.004 ** 2
+    assert accel.max() <= 1.0 + 1e-6
+    assert not robot.protective_stopped  # unlimited, this jump is a protective stop (test above)
+    assert np.linalg.norm(path[-1] - START) < 0.1  # still on its way
+
+
+def test_targets_outside_the_workspace_are_clamped_into_it(loop_factory):
+    loop, robot = loop_factory(workspace_low_m=(0.3, -0.4, 0.35), workspace_high_m=(0.8, 0.4, 0.9))
+    path = run_cycles(loop, 200, _cmds((CMD_SCHEDULE, [0.55, 0.0, 0.10], time.time() + 0.2)))
+    assert path[:, 2].min() >= 0.35 - 1e-12
+    assert path[-1][2] == pytest.approx(0.35)
+    assert loop.box.report.n_box_clamped > 0
+    assert min(c[2][0][2] for c in servo_calls(robot)) >= 0.35 - 1e-12
+
+
+def test_stale_targets_are_dropped(loop_factory):
+    loop, _ = loop_factory()
+    path = run_cycles(loop, 20, _cmds((CMD_SCHEDULE, [0.6, 0.0, 0.45], time.time() - 0.5)))
+    assert loop.n_stale == 1 and np.allclose(path, START)
+
+
+def test_watchdog_holds_when_commands_stop_arriving(loop_factory):
+    loop, _ = loop_factory(watchdog_timeout_s=0.15)
+    far = np.array([0.55, 0.3, 0.45])
+    run_cycles(loop, 5, _cmds((CMD_SCHEDULE, far, time.time() + 2.0)))
+    path = run_cycles(loop, 100, keepalive=False)  # 0.4 s without any command
+    assert loop.status & STATUS_WATCHDOG_HOLD
+    assert np.linalg.norm(path[-1] - far) > 0.2  # it did not carry on to the far target
+    assert np.linalg.norm(path[-1] - path[-10]) < 1e-6  # it stopped
+    run_cycles(loop, 2)
+    assert not loop.status & STATUS_WATCHDOG_HOLD
+
+
+def test_protective_stop_halts_servoing_and_recovers_only_on_request(loop_factory):
+    loop, robot = loop_factory()
+    run_cycles(loop, 10, _cmds((CMD_SCHEDULE, [0.55, 0.1, 0.45], time.time() + 1.0)))
+    robot.raise_protective_stop("test collision")
+    n_before = len(servo_calls(robot))
+    run_cycles(loop, 60, _cmds((CMD_SCHEDULE, [0.7, 0.1, 0.45], time.time() + 0.2)))
+    assert loop.status & STATUS_PROTECTIVE_STOP
+    assert loop.ring.get_last()["status"] & STATUS_PROTECTIVE_STOP
+    assert len(servo_calls(robot)) == n_before  # nothing sent while stopped
+    assert "unlockProtectiveStop" not in [c[0] for c in robot.calls]  # never automatic
+    stopped_at = np.asarray(robot.tcp[:3]).copy()
+    run_cycles(loop, 100, _cmds((CMD_RECOVER, [0, 0, 0], 0.0)))  # 0.4 s > unlock delay 0.2 s
+    names = [c[0] for c in robot.calls]
+    assert "unlockProtectiveStop" in names and "reuploadScript" in names
+    assert not loop.status & STATUS_PROTECTIVE_STOP and not robot.protective_stopped
+    # resumed holding where the arm is, not toward the target it stopped on
+    assert np.allclose(loop.limiter.pos, stopped_at, atol=1e-6)
+    assert loop.n_protective_stops == 1
+
+
+# ------------------------------------------------------------------------------------------------
+# The controller process
+# ------------------------------------------------------------------------------------------------
+
+def test_controller_process_streams_state_and_stops_cleanly_on_sigterm(tmp_path):
+    record = tmp_path / "calls.json"
+    cfg = RobotConfig(backend="fake_rtde", ip="fake-proc",
+                      fake=dict(start_tcp_pose=(*START, math.pi, 0, 0), record_path=str(record)))
+    robot = UR10eController(cfg).start()
+    try:
+        t0 = time.time()
+        robot.schedule_waypoint([0.6, 0.0, 0.42], t0 + 0.3)
+        for _ in range(8):
+            time.sleep(0.1)
+            robot.keepalive()
+        s = robot.get_state()
+        assert np.allclose(s["robot_eef_pos"], [0.6, 0.0, 0.42], atol=5e-3)
+        hist = robot.get_state_k(100)
+        assert np.all(np.diff(hist["timestamp"]) > 0)
+        assert hist["robot_joint_pos"].shape == (100, 6)
+        os.kill(robot.process.pid, signal.SIGTERM)
+        robot.process.join(5)
+        assert robot.process.exitcode == 0
+    finally:
+        robot.stop()
+    calls = [c[0] for c in json.loads(record.read_text())["calls"]]
+    assert calls[-1] == "disconnect" and "servoStop" in calls  # parked the arm on the way out
+
+
+def test_controller_start_failure_is_one_clear_error():
+    cfg = RobotConfig(backend="rtde", ip="127.0.0.1")  # nothing listens: ur_rtde cannot connect
+    pytest.importorskip("rtde_control")
+    with pytest.raises(RuntimeError, match="failed to start"):
+        UR10eController(cfg).start(timeout_s=30)
+
+
+def test_bad_robot_config_names_the_key():
+    with pytest.raises(ValueError, match="robot.lookahead_s"):
+        RobotConfig.from_dict({"lookahead_s": 0.5})
+    with pytest.raises(ValueError, match="unknown key"):
+        RobotConfig.from_dict({"speed": 1})
+
+
+def test_interpolator_blend_never_overshoots_and_limits_acceleration():
+    w, dt = 0.2, 0.004
+    it = WaypointInterpolator(0.0, [0, 0, 0])
+    for k in range(1, 6):  # a zig-zag of waypoints
+        it.schedule([0.05 * k, 0.04 * (k % 2), 0], 0.15 * k, 0.0, 0.3, keep_past_s=w)
+    pts = np.array([it.smoothed(i * dt, w) for i in range(300)])
+    assert pts[:, 1].max() <= 0.04 + 1e-12 and pts[:, 1].min() >= -1e-12
+    v = np.diff(pts, axis=0) / dt
+    a = np.linalg.norm(np.diff(v, axis=0), axis=1) / dt
+    assert a.max() < 2 * 0.3 / w + 1e-6
+    assert np.allclose(pts[-1], [0.25, 0.04, 0.0])
