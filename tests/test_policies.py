@@ -15,6 +15,8 @@ from diffusion_policy.model.diffusion.ema import EMAModel
 from diffusion_policy.model.vision.obs_encoder import ObsEncoder, ShapeMetaError
 from diffusion_policy.policy.base import Policy
 from diffusion_policy.policy.diffusion_unet import DiffusionUnetPolicy
+from diffusion_policy.policy.ibc_dfo import IbcDfoPolicy
+from diffusion_policy.policy.lstm_gmm import LstmGmmPolicy
 
 CONFIG_DIR = Path(__file__).resolve().parents[1] / "config" / "policy"
 
@@ -145,6 +147,117 @@ def test_diffusion_jaw_head_ablation_learns_jaws_with_bce():
     assert accuracy > 0.9
 
 
+# ---------------------------------------------------------------------------- IBC
+def tiny_ibc(shape_meta=LOWDIM_META, **kw):
+    args = dict(horizon=16, n_obs_steps=2, n_action_steps=2, hidden_dim=128, dropout=0.0, train_n_neg=128,
+                pred_n_samples=256, crop_shape=[20, 20])
+    args.update(kw)
+    return IbcDfoPolicy(shape_meta, **args)
+
+
+def test_ibc_overfits_with_info_nce_and_keeps_action_contract():
+    torch.manual_seed(0)
+    batch = synthetic_batch(LOWDIM_META)
+    policy = tiny_ibc()
+    policy.set_normalizer(fit_normalizer(batch, LOWDIM_META))
+    assert isinstance(policy, Policy)
+    torch.testing.assert_close(policy.action_low, -torch.ones(5))  # limits normalization: the box is [-1, 1]
+    torch.testing.assert_close(policy.action_high, torch.ones(5))
+    losses = train(policy, batch, 200, lr=1e-3)
+    assert np.mean(losses[-20:]) < np.mean(losses[:10]) / 10
+    torch.manual_seed(1)
+    out = policy.predict_action(obs_window(batch, 2))
+    assert out["action"].shape == (8, 2, 5) and out["action_pred"].shape == (8, 2, 5)
+    assert set(out["action"][..., 3:].unique().tolist()) <= {0.0, 1.0}
+    window = batch["action"][:, policy.action_pred_offset:policy.action_pred_offset + 2]
+    assert (out["action"][..., 3:] == window[..., 3:]).float().mean() > 0.9
+    # DFO finds actions far closer to the demonstration than a uniform guess in the box
+    assert (out["action"][..., :3] - window[..., :3]).abs().mean() < 0.5 * (window[..., :3] - window[..., :3].mean()).abs().mean() + 0.05
+
+
+@pytest.mark.parametrize("variant", [
+    dict(),  # diffusion_policy: constant noise, final sample
+    dict(pred_n_iter=4, noise_schedule="shrink", noise_scale=0.33, noise_shrink=0.5, clip_samples=True,
+         final_selection="argmax"),  # ibc repos
+])
+def test_ibc_dfo_variants_and_state_roundtrip(variant):
+    torch.manual_seed(0)
+    batch = synthetic_batch(IMAGE_META, batch_size=2)
+    policy = tiny_ibc(IMAGE_META, **variant)
+    policy.set_normalizer(fit_normalizer(batch, IMAGE_META))
+    train(policy, batch, 2)
+    clone = tiny_ibc(IMAGE_META, **variant)
+    clone.load_state_dict(policy.state_dict())
+    clone.eval()
+    obs = obs_window(batch, 2)
+    torch.manual_seed(3)
+    a = policy.predict_action(obs)
+    torch.manual_seed(3)
+    b = clone.predict_action(obs)
+    assert torch.equal(a["action"], b["action"]) and torch.equal(a["action_pred"], b["action_pred"])
+    if variant.get("clip_samples"):
+        normalized = policy.normalizer["action"].normalize(a["action_pred"])
+        assert normalized[..., :3].abs().max() <= 1.0 + 1e-5
+
+
+# ---------------------------------------------------------------------------- LSTM-GMM
+def tiny_lstm(shape_meta=LOWDIM_META, **kw):
+    args = dict(horizon=10, n_obs_steps=10, rnn_hidden_dim=64, crop_shape=[20, 20])
+    args.update(kw)
+    return LstmGmmPolicy(shape_meta, **args)
+
+
+def test_lstm_gmm_overfits_and_carries_state_between_calls():
+    torch.manual_seed(0)
+    batch = synthetic_batch(LOWDIM_META, steps=10)
+    policy = tiny_lstm()
+    policy.set_normalizer(fit_normalizer(batch, LOWDIM_META))
+    assert isinstance(policy, Policy)
+    losses = train(policy, batch, 300)
+    assert np.mean(losses[-20:]) < np.mean(losses[:10]) - 10  # NLL, goes negative as stds shrink
+    policy.reset()
+    errors = []
+    for t in range(10):  # one frame per call, as in a rollout
+        out = policy.predict_action({k: v[:, t:t + 1] for k, v in batch["obs"].items()})
+        assert out["action"].shape == (8, 1, 5) and out["action_pred"].shape == (8, 1, 5)
+        assert set(out["action"][..., 3:].unique().tolist()) <= {0.0, 1.0}
+        errors.append((out["action"][:, 0, :3] - batch["action"][:, t, :3]).abs().mean())
+    assert torch.stack(errors).mean() < 0.1
+    # the 11th call starts a fresh state (reset every rnn_horizon calls): same as after reset()
+    torch.manual_seed(5)
+    eleventh = policy.predict_action({k: v[:, :1] for k, v in batch["obs"].items()})
+    policy.reset()
+    torch.manual_seed(5)
+    fresh = policy.predict_action({k: v[:, :1] for k, v in batch["obs"].items()})
+    assert torch.equal(eleventh["action_pred"], fresh["action_pred"])
+    # while the state is carried, the same frame gives a different (history-dependent) output
+    second = policy.predict_action({k: v[:, :1] for k, v in batch["obs"].items()})
+    assert not torch.allclose(second["action_pred"], fresh["action_pred"])
+
+
+def test_lstm_gmm_needs_obs_for_the_whole_sequence_and_roundtrips():
+    torch.manual_seed(0)
+    batch = synthetic_batch(IMAGE_META, batch_size=2, steps=10)
+    policy = tiny_lstm(IMAGE_META)
+    policy.set_normalizer(fit_normalizer(batch, IMAGE_META))
+    short = {"obs": obs_window(batch, 2), "action": batch["action"]}
+    with pytest.raises(ShapeMetaError, match="n_obs_steps: 10"):
+        policy.compute_loss(short)
+    train(policy, batch, 2)
+    clone = tiny_lstm(IMAGE_META)
+    clone.load_state_dict(policy.state_dict())
+    clone.eval()
+    for p in (policy, clone):
+        p.reset()
+    for t in range(3):
+        obs = {k: v[:, t:t + 1] for k, v in batch["obs"].items()}
+        torch.manual_seed(t)
+        a = policy.predict_action(obs)
+        torch.manual_seed(t)
+        b = clone.predict_action(obs)
+        assert torch.equal(a["action_pred"], b["action_pred"])
+
+
 # ---------------------------------------------------------------------------- encoder, errors
 def test_encoder_groupnorm_only_crops_and_shared_trunk():
     meta = {"obs": {"a_rgb": {"shape": [3, 72, 72], "type": "rgb"}, "b_rgb": {"shape": [3, 72, 72], "type": "rgb"},
@@ -217,16 +330,23 @@ def test_ema_warmup_decay_averages_and_state_roundtrip():
 
 
 # ---------------------------------------------------------------------------- hydra configs
-@pytest.mark.parametrize("name, overrides", [
-    ("diffusion_unet", {"down_dims": [32, 64], "diffusion_step_embed_dim": 32, "crop_shape": [20, 20]}),
+@pytest.mark.parametrize("name, steps, overrides", [
+    ("diffusion_unet", (16, 2, 8), {"down_dims": [32, 64], "diffusion_step_embed_dim": 32, "crop_shape": [20, 20]}),
+    ("ibc_dfo", (2, 2, 1), {"hidden_dim": 64, "train_n_neg": 16, "crop_shape": [20, 20]}),
+    ("lstm_gmm", (10, 10, 1), {"rnn_hidden_dim": 32, "crop_shape": [20, 20]}),
 ])
-def test_policy_config_group_instantiates(name, overrides):
+def test_policy_config_group_instantiates(name, steps, overrides):
     policy_cfg = OmegaConf.load(CONFIG_DIR / f"{name}.yaml")
-    root = OmegaConf.create({"shape_meta": IMAGE_META, "horizon": 16, "n_obs_steps": 2, "n_action_steps": 8,
-                             "policy": policy_cfg})
+    horizon, n_obs, n_act = steps
+    root = OmegaConf.create({"shape_meta": IMAGE_META, "horizon": horizon, "n_obs_steps": n_obs,
+                             "n_action_steps": n_act, "policy": policy_cfg})
     root.policy = OmegaConf.merge(root.policy, overrides)
     policy = instantiate(root.policy)
-    batch = synthetic_batch(IMAGE_META, batch_size=2)
+    assert isinstance(policy, Policy)
+    batch = synthetic_batch(IMAGE_META, batch_size=2, steps=horizon)
     policy.set_normalizer(fit_normalizer(batch, IMAGE_META))
     loss, log = policy.compute_loss(batch)
     assert torch.isfinite(loss) and "loss" in log
+    policy.eval()
+    out = policy.predict_action(obs_window(batch, n_obs))
+    assert out["action"].shape == (2, n_act, 5)
