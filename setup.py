@@ -11,6 +11,8 @@ INSTALL_REQUIRES = [
     "omegaconf>=2.3,<2.4",
     "zarr>=3,<4",
     "numcodecs>=0.13",
+    # JPEG 2000 image codec of diffusion_policy's real-robot stores (last line built for numpy 1.x)
+    "imagecodecs>=2024.1,<2025",
     "diffusers>=0.30",
     "safetensors>=0.4",
     "einops>=0.7",

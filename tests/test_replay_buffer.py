@@ -183,6 +183,22 @@ def test_reads_diffusion_policy_v2_directory_and_zip(tmp_path):
     assert_episodes(rbz)
 
 
+def test_reads_diffusion_policy_jpeg2k_images(tmp_path):
+    """diffusion_policy's real-robot stores compress camera frames with imagecodecs' JPEG 2000."""
+    from imagecodecs.numcodecs import Jpeg2k
+
+    d = tmp_path / "real_dp.zarr"
+    root = zarr.open_group(str(d), mode="w", zarr_format=2)
+    frames = np.random.default_rng(0).integers(0, 255, size=(6, 24, 24, 3), dtype=np.uint8)
+    root.create_group("data").create_array(
+        "camera_0", shape=frames.shape, chunks=(1, 24, 24, 3), dtype="u1",
+        compressor=Jpeg2k(level=100, reversible=True))[:] = frames  # lossless
+    root.create_group("meta").create_array("episode_ends", shape=(2,), dtype="i8",
+                                           compressor=None)[:] = [2, 6]
+    rb = ReplayBuffer.copy_from_path(d)
+    np.testing.assert_array_equal(rb.get_episode(1)["camera_0"], frames[2:])
+
+
 def test_bad_input_errors_name_path_key_and_fix(tmp_path):
     with pytest.raises(ReplayBufferError, match=r"missing\.zarr: no such store"):
         ReplayBuffer.create_from_path(tmp_path / "missing.zarr", mode="r")

@@ -398,7 +398,25 @@ class ReplayBuffer:
 
 
 # ---------------------------------------------------------------------- validation helpers
+def register_image_codecs() -> None:
+    """Make diffusion_policy's image codecs (``imagecodecs_jpeg2k`` etc.) known to numcodecs, so
+    its real-robot stores read. Idempotent."""
+    global _CODECS_REGISTERED
+    if _CODECS_REGISTERED:
+        return
+    try:
+        from imagecodecs.numcodecs import register_codecs
+    except ImportError:  # optional: only stores that use those codecs need it
+        return
+    register_codecs(verbose=False)
+    _CODECS_REGISTERED = True
+
+
+_CODECS_REGISTERED = False
+
+
 def _open_root(path: Path, mode: str):
+    register_image_codecs()
     try:
         if path.suffix == ".zip":
             store = zarr.storage.ZipStore(str(path), mode="r")
