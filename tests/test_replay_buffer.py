@@ -192,11 +192,15 @@ def test_reads_diffusion_policy_jpeg2k_images(tmp_path):
     frames = np.random.default_rng(0).integers(0, 255, size=(6, 24, 24, 3), dtype=np.uint8)
     root.create_group("data").create_array(
         "camera_0", shape=frames.shape, chunks=(1, 24, 24, 3), dtype="u1",
-        compressor=Jpeg2k(level=100, reversible=True))[:] = frames  # lossless
+        compressor=Jpeg2k(level=50))[:] = frames
     root.create_group("meta").create_array("episode_ends", shape=(2,), dtype="i8",
                                            compressor=None)[:] = [2, 6]
+    codec = Jpeg2k(level=50)  # lossy: expect exactly what the codec round trip gives
+    expected = np.stack([np.asarray(codec.decode(codec.encode(f))).reshape(f.shape)
+                         for f in frames])
+    assert np.abs(expected.astype(int) - frames).max() <= 8
     rb = ReplayBuffer.copy_from_path(d)
-    np.testing.assert_array_equal(rb.get_episode(1)["camera_0"], frames[2:])
+    np.testing.assert_array_equal(rb.get_episode(1)["camera_0"], expected[2:])
 
 
 def test_bad_input_errors_name_path_key_and_fix(tmp_path):
