@@ -4,6 +4,7 @@ real pyspacemouse device class over a fake HID object, and the keyboard reader o
 from __future__ import annotations
 
 import os
+import re
 import threading
 import time
 
@@ -72,7 +73,7 @@ def test_heartbeat_keeps_the_watchdog_fed(fake, jaws):
 
 
 def test_lost_ack_is_retried_with_the_same_seq(fake, jaws):
-    fake.drop_replies(1)
+    fake.drop_replies(1, "OK")
     assert jaws.set(1, 1) is True
     sent = [line for line in fake.received if line.startswith("J ")]
     assert len(sent) == 2 and sent[0] == sent[1]  # the retry repeats the seq: idempotent
@@ -80,7 +81,7 @@ def test_lost_ack_is_retried_with_the_same_seq(fake, jaws):
 
 
 def test_ack_timeout_is_bounded_and_flagged(fake, jaws):
-    fake.drop_replies(3)  # the first try and both retries go unanswered
+    fake.drop_replies(3, "OK")  # the first try and both retries go unanswered
     t0 = time.monotonic()
     assert jaws.set(1, 0) is False
     elapsed = time.monotonic() - t0
@@ -162,7 +163,7 @@ def test_board_reset_is_flagged(fake, jaws):
 
 
 def test_state_never_waits_on_the_port(fake, jaws):
-    fake.drop_replies(100)
+    fake.drop_replies(100, "OK")
     worst = 0.0
     done = threading.Event()
     threading.Thread(target=lambda: (jaws.set(1, 0), done.set()), daemon=True).start()
@@ -232,3 +233,267 @@ def test_find_port_matches_usb_ids(monkeypatch):
     assert find_port(serial_number="B") == "/dev/ttyACM1"
     with pytest.raises(JawError, match="2341:0069.*README"):
         find_port(serial_number="nope")
+
+
+# ---- SpaceMouse ---------------------------------------------------------------------------------
+
+class FakeHid:
+    """Stands in for an easyhid device under the real pyspacemouse ``SpaceMouseDevice``: hands out
+    queued HID input reports (SpaceMouse Compact layout), or nothing (non-blocking read)."""
+
+    product_string, manufacturer_string = "SpaceMouse Compact", "3Dconnexion"
+    release_number, serial_number = 0x0437, "TEST"
+
+    def __init__(self):
+        self.reports: list[bytes] = []
+        self.lock = threading.Lock()
+        self.fail = False
+        self.closed = False
+
+    def open(self):
+        pass
+
+    def close(self):
+        self.closed = True
+
+    def set_nonblocking(self, flag):
+        pass
+
+    def read(self, n):
+        if self.fail:
+            raise OSError("device unplugged")
+        with self.lock:
+            return self.reports.pop(0) if self.reports else b""
+
+    def push_translation(self, x, y, z):  # raw HID axes in [-1, 1] (HID: +y toward user, +z down)
+        raw = [int(round(v * 350)) & 0xFFFF for v in (x, y, z)]
+        with self.lock:
+            self.reports.append(bytes([1] + [b for r in raw for b in (r & 0xFF, r >> 8)]))
+
+    def push_buttons(self, left, right):
+        with self.lock:
+            self.reports.append(bytes([3, (left << 0) | (right << 1), 0, 0, 0, 0, 0]))
+
+
+@pytest.fixture
+def hid_mouse():
+    import pyspacemouse
+    from pyspacemouse import AxisConvention, SpaceMouseDevice, apply_axis_convention
+
+    spec = apply_axis_convention(pyspacemouse.get_device_specs()["SpaceMouseCompact"],
+                                 AxisConvention.HID_Z_UP)
+    hid = FakeHid()
+    device = SpaceMouseDevice(info=spec, device=hid)
+    device.open()
+    return hid, device
+
+
+def test_spacemouse_deadzone_scale_and_axes(hid_mouse):
+    from diffusion_policy.env.real.spacemouse import SpaceMouseTeleop, TeleopDevice, TeleopMapping
+
+    hid, device = hid_mouse
+    teleop = SpaceMouseTeleop(TeleopMapping(deadzone=0.1, max_speed_mps=0.2), device=device)
+    assert isinstance(teleop, TeleopDevice)
+    with teleop:
+        hid.push_translation(0.05, 0.0, 0.0)  # inside the deadzone
+        assert _wait(lambda: not hid.reports)
+        time.sleep(0.02)
+        np.testing.assert_allclose(teleop.get().v_xyz_mps, 0.0)
+        hid.push_translation(0.55, -1.0, 1.0)  # HID: away from the user, pushed down
+        assert _wait(lambda: abs(teleop.get().v_xyz_mps[0]) > 0)
+        v = teleop.get().v_xyz_mps
+        # (0.55 - 0.1) / 0.9 = 0.5 of full speed on x; z-up frame: +y away, -z down.
+        np.testing.assert_allclose(v, [0.1, 0.2, -0.2], atol=1e-3)
+        assert teleop.get().ok
+    assert hid.closed
+
+
+def test_spacemouse_rising_edge_toggles_one_jaw(hid_mouse):
+    from diffusion_policy.env.real.spacemouse import SpaceMouseTeleop
+
+    hid, device = hid_mouse
+    with SpaceMouseTeleop(device=device) as teleop:
+        assert teleop.get().jaws == (0, 0)
+        for press in [(1, 0), (1, 0), (0, 0)]:  # left pressed, held, released
+            hid.push_buttons(*press)
+        assert _wait(lambda: not hid.reports)
+        time.sleep(0.02)
+        assert teleop.get().jaws == (1, 0)  # held does not toggle again
+        hid.push_buttons(0, 1)
+        hid.push_buttons(1, 1)
+        hid.push_buttons(0, 0)
+        assert _wait(lambda: teleop.get().jaws == (0, 1))
+        teleop.reset((0, 0))
+        assert teleop.get().jaws == (0, 0)
+
+
+def test_spacemouse_read_failure_stops_motion(hid_mouse):
+    from diffusion_policy.env.real.spacemouse import SpaceMouseTeleop
+
+    hid, device = hid_mouse
+    with SpaceMouseTeleop(device=device) as teleop:
+        hid.push_translation(1.0, 0.0, 0.0)
+        assert _wait(lambda: teleop.get().v_xyz_mps[0] > 0)
+        hid.fail = True
+        assert _wait(lambda: not teleop.get().ok)
+        np.testing.assert_array_equal(teleop.get().v_xyz_mps, 0.0)
+
+
+def test_spacemouse_missing_device_names_the_fix(monkeypatch):
+    import pyspacemouse
+
+    from diffusion_policy.env.real.spacemouse import SpaceMouseTeleop, TeleopError
+
+    def no_device(**kwargs):
+        raise RuntimeError("No connected or supported devices found.")
+
+    monkeypatch.setattr(pyspacemouse, "open", no_device)
+    with pytest.raises(TeleopError, match="libhidapi"):
+        SpaceMouseTeleop().start()
+
+
+def test_scripted_teleop_replays_steps_and_toggles(tmp_path):
+    import json
+
+    from diffusion_policy.env.real.spacemouse import ScriptedTeleop, TeleopError
+
+    now = [0.0]
+    script = [(0.0, [0.1, 0, 0], [0, 0]), (0.5, [0, 0, -0.05], [1, 0]), (0.6, [0, 0, -0.05], [1, 0]),
+              (0.7, [0, 0, 0], [0, 0]), (1.0, [0, 0, 0], [0, 1])]
+    teleop = ScriptedTeleop(script, clock=lambda: now[0]).start()
+    c = teleop.get()
+    np.testing.assert_allclose(c.v_xyz_mps, [0.1, 0, 0])
+    assert c.jaws == (0, 0)
+    now[0] = 0.9  # the press at 0.5 and the hold at 0.6 were never sampled: still one toggle
+    assert teleop.get().jaws == (1, 0)
+    assert not teleop.done
+    now[0] = 2.0
+    c = teleop.get()
+    assert c.jaws == (1, 1) and teleop.done
+    np.testing.assert_array_equal(c.v_xyz_mps, 0.0)
+
+    path = tmp_path / "teleop.json"
+    path.write_text(json.dumps([{"t": 0, "v": [0, 0, 0.01], "buttons": [0, 0]},
+                                [1.0, [0, 0, 0], [0, 0]]]))
+    assert ScriptedTeleop.from_file(path).steps[0][1][2] == 0.01
+    path.write_text(json.dumps([[0.0, [0, 0], [0, 0]]]))
+    with pytest.raises(TeleopError, match=r"teleop.json: step 0"):
+        ScriptedTeleop.from_file(path)
+
+
+# ---- keyboard -----------------------------------------------------------------------------------
+
+def _lflag(fd):
+    import termios
+    return termios.tcgetattr(fd)[3]
+
+
+def test_terminal_keys_on_a_pty_cbreak_commands_and_restore():
+    import termios
+
+    from diffusion_policy.env.real.keyboard import Command, KeySource, TerminalKeys
+
+    master, slave = os.openpty()
+    try:
+        before = termios.tcgetattr(slave)
+        assert _lflag(slave) & termios.ICANON and _lflag(slave) & termios.ECHO
+        keys = TerminalKeys(slave)
+        assert isinstance(keys, KeySource)
+        with keys:
+            assert not _lflag(slave) & termios.ICANON and not _lflag(slave) & termios.ECHO
+            assert _lflag(slave) & termios.ISIG  # Ctrl-C still interrupts
+            os.write(master, b"c\x1b[As")  # an arrow key between two commands is ignored
+            assert _wait(lambda: len(keys._events) >= 2)
+            assert [e.command for e in keys.poll()] == [Command.START, Command.STOP_SAVE]
+            os.write(master, b"\x7fy\x7fn")
+            assert _wait(lambda: len(keys._events) >= 4)
+            assert [e.command for e in keys.poll()] == [
+                Command.DELETE_REQUEST, Command.DELETE_CONFIRM,
+                Command.DELETE_REQUEST, Command.DELETE_CANCEL]
+            os.write(master, b"13q")
+            assert _wait(lambda: len(keys._events) >= 3)
+            events = keys.poll()
+            assert [(e.command, e.label) for e in events] == [
+                (Command.LABEL, "success"), (Command.LABEL, "one_leg_only"), (Command.QUIT, None)]
+            assert keys.poll() == []
+        assert termios.tcgetattr(slave) == before
+    finally:
+        os.close(master)
+        os.close(slave)
+
+
+def test_terminal_restored_after_ctrl_c_in_a_child_process():
+    import pty
+    import sys
+
+    script = (
+        "import termios, time\n"
+        "from diffusion_policy.env.real.keyboard import TerminalKeys\n"
+        "before = termios.tcgetattr(0)\n"
+        "try:\n"
+        "    with TerminalKeys(0):\n"
+        "        cbreak = not termios.tcgetattr(0)[3] & termios.ICANON\n"
+        "        print('READY', cbreak, flush=True)\n"
+        "        time.sleep(10)\n"
+        "except KeyboardInterrupt:\n"
+        "    print('RESTORED', termios.tcgetattr(0) == before, flush=True)\n")
+    pid, fd = pty.fork()
+    if pid == 0:  # child: the pty is its controlling terminal, so Ctrl-C is a real SIGINT
+        os.execv(sys.executable, [sys.executable, "-c", script])
+    out = b""
+
+    def read_until(word):
+        nonlocal out
+        while not re.search(word + rb" \w+\r?\n", out) and time.monotonic() < deadline:
+            try:
+                out += os.read(fd, 1024)
+            except OSError:  # the child has exited
+                return
+
+    try:
+        deadline = time.monotonic() + 30
+        read_until(b"READY")
+        assert b"READY True" in out, out
+        os.write(fd, b"\x03")
+        read_until(b"RESTORED")
+        assert b"RESTORED True" in out, out
+    finally:
+        _, status = os.waitpid(pid, 0)
+        os.close(fd)
+    assert os.waitstatus_to_exitcode(status) == 0
+
+
+def test_pipe_and_scripted_keys():
+    from diffusion_policy.env.real.keyboard import (KEY_HELP, LABEL_KEYS, Command, KeyboardError,
+                                                    ScriptedKeys, TerminalKeys, open_keyboard)
+    from diffusion_policy.env.base import FAILURE_REASONS
+
+    r, w = os.pipe()
+    try:
+        keys = open_keyboard("auto", fd=r) if not os.environ.get("DISPLAY") else TerminalKeys(r)
+        assert isinstance(keys, TerminalKeys) and not keys.is_tty
+        with keys:
+            os.write(w, b"cs")
+            os.close(w)
+            w = -1
+            assert _wait(lambda: keys.eof)
+            assert [e.command for e in keys.poll()] == [Command.START, Command.STOP_SAVE]
+    finally:
+        os.close(r)
+        if w >= 0:
+            os.close(w)
+
+    now = [0.0]
+    scripted = ScriptedKeys([(0.0, "c"), (2.0, "s"), (2.5, "\x7f"), (2.6, "y")],
+                            clock=lambda: now[0]).start()
+    assert [e.command for e in scripted.poll()] == [Command.START]
+    now[0] = 3.0
+    assert [e.command for e in scripted.poll()] == [
+        Command.STOP_SAVE, Command.DELETE_REQUEST, Command.DELETE_CONFIRM]
+    assert scripted.done
+
+    assert set(LABEL_KEYS.values()) == {"success", *FAILURE_REASONS}
+    assert all(reason in KEY_HELP for reason in FAILURE_REASONS)
+    if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+        with pytest.raises(KeyboardError, match="terminal"):
+            open_keyboard("display")

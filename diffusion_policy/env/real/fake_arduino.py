@@ -138,7 +138,8 @@ class FakeArduino:
 
     Hooks: ``pull_cable(close=False)`` (the board keeps running, bytes are lost both ways; with
     ``close=True`` the pty is closed so the host's reads fail, as when a USB device vanishes),
-    ``plug_cable()``, ``drop_replies(n)`` (lose the next n replies), ``reply_delay_s``,
+    ``plug_cable()``, ``drop_replies(n, prefix)`` (lose the next n replies starting with prefix),
+    ``reply_delay_s``,
     ``reboot()`` (a reset: valves de-energised, BOOT mode, banner), ``valves()`` and ``on_valves``
     (called from the fake's thread with ``(left, right)`` whenever an output changes).
     """
@@ -156,6 +157,7 @@ class FakeArduino:
         self._t0 = time.monotonic()
         self._connected = True
         self._drop = 0
+        self._drop_prefix = ""
         self._delayed: list[tuple[float, bytes]] = []
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -219,9 +221,10 @@ class FakeArduino:
                 self._open_pty()
             self._connected = True
 
-    def drop_replies(self, n: int) -> None:
+    def drop_replies(self, n: int, prefix: str = "") -> None:
+        """Lose the next ``n`` replies that start with ``prefix`` (e.g. ``"OK"``: lost acks)."""
         with self._lock:
-            self._drop = int(n)
+            self._drop, self._drop_prefix = int(n), prefix
 
     def reboot(self) -> None:
         with self._lock:
@@ -277,7 +280,7 @@ class FakeArduino:
 
     def _reply(self, text: str) -> None:
         with self._lock:
-            if self._drop > 0:
+            if self._drop > 0 and text.startswith(self._drop_prefix):
                 self._drop -= 1
                 return
         self._write(text.encode())

@@ -1,0 +1,294 @@
+"""Teleoperation input for demonstrations: a 3Dconnexion SpaceMouse (pyspacemouse 2.x) or a script.
+
+The operator's device gives a base-frame velocity (translation only: the tool stays top-down) and
+jaw targets: each button's rising edge toggles one jaw. Devices are read in their own thread and
+``get()`` only copies the latest command, so a control loop never waits on USB. On a read error the
+command's velocity drops to zero and ``ok`` turns False: a lost device must not keep the arm moving.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+HID_HINT = ("install the HID library (Debian: apt-get install libhidapi-hidraw0) and allow access "
+            "to /dev/hidraw* (udev rule for 3Dconnexion, vendor 256f or 046d)")
+
+
+class TeleopError(RuntimeError):
+    """No teleop device, or a bad teleop script."""
+
+
+@dataclass(frozen=True)
+class TeleopCommand:
+    """What the operator asks for now: ``v_xyz_mps`` (3,) base-frame velocity, ``jaws`` the toggled
+    jaw targets ``(g_L, g_R)`` (1 = closed), ``buttons`` the raw levels, ``ok`` False after a device
+    fault (velocity then zero), ``t_s`` the host-clock time of the reading."""
+
+    t_s: float
+    v_xyz_mps: np.ndarray
+    jaws: tuple[int, int]
+    buttons: tuple[int, ...] = ()
+    ok: bool = True
+
+
+@runtime_checkable
+class TeleopDevice(Protocol):
+    """``start()``/``stop()`` (context manager too), ``get() -> TeleopCommand`` (latest, never blocks),
+    ``reset(jaws)`` (set the toggled jaw targets, e.g. open at the start of an episode)."""
+
+    def start(self) -> "TeleopDevice": ...
+
+    def stop(self) -> None: ...
+
+    def get(self) -> TeleopCommand: ...
+
+    def reset(self, jaws: tuple[int, int] = (0, 0)) -> None: ...
+
+
+@dataclass
+class TeleopMapping:
+    """Device deflection ``[-1, 1]^3`` -> base-frame velocity in m/s.
+
+    Each axis below ``deadzone`` reads zero; above it the remainder is rescaled to ``[0, 1]`` so the
+    speed is continuous at the edge. ``device_to_base`` (3x3) maps the device's right-handed z-up
+    axes to the robot base frame (identity when the operator faces along the base x axis).
+    """
+
+    deadzone: float = 0.1
+    max_speed_mps: float = 0.1
+    device_to_base: np.ndarray = field(default_factory=lambda: np.eye(3))
+
+    def __post_init__(self):
+        if not 0.0 <= self.deadzone < 1.0:
+            raise ValueError(f"deadzone={self.deadzone}: use a fraction in [0, 1)")
+        if self.max_speed_mps <= 0:
+            raise ValueError(f"max_speed_mps={self.max_speed_mps}: must be positive")
+        self.device_to_base = np.asarray(self.device_to_base, dtype=np.float64).reshape(3, 3)
+
+    def velocity(self, xyz: Sequence[float]) -> np.ndarray:
+        a = np.clip(np.nan_to_num(np.asarray(xyz, dtype=np.float64), nan=0.0), -1.0, 1.0)
+        mag = np.maximum(np.abs(a) - self.deadzone, 0.0) / (1.0 - self.deadzone)
+        return self.device_to_base @ (np.sign(a) * mag) * self.max_speed_mps
+
+
+class JawToggler:
+    """Rising edge of button ``button_for_jaw[i]`` toggles jaw ``i``; holding a button does nothing."""
+
+    def __init__(self, button_for_jaw: Sequence[int] = (0, 1), jaws: tuple[int, int] = (0, 0)):
+        self.button_for_jaw = tuple(int(b) for b in button_for_jaw)
+        if len(self.button_for_jaw) != 2:
+            raise ValueError(f"button_for_jaw={button_for_jaw}: give one button per jaw (two)")
+        self.jaws = (int(jaws[0]), int(jaws[1]))
+        self._previous = [0, 0]
+
+    def reset(self, jaws: tuple[int, int] = (0, 0)) -> None:
+        self.jaws = (int(jaws[0]), int(jaws[1]))
+
+    def update(self, buttons: Sequence[int]) -> tuple[int, int]:
+        jaws = list(self.jaws)
+        for i, b in enumerate(self.button_for_jaw):
+            level = 1 if b < len(buttons) and buttons[b] else 0
+            if level and not self._previous[i]:
+                jaws[i] = 1 - jaws[i]
+            self._previous[i] = level
+        self.jaws = (jaws[0], jaws[1])
+        return self.jaws
+
+
+class SpaceMouseTeleop:
+    """A SpaceMouse read by pyspacemouse 2.x in a background thread.
+
+    Args:
+        mapping: deadzone, speed and axes (see ``TeleopMapping``).
+        button_for_jaw: button indices toggling the left and right jaw (SpaceMouse Compact and
+            Wireless: 0 = left button, 1 = right button).
+        device_name: a pyspacemouse device name (e.g. ``"SpaceMouseCompact"``); ``None`` = first found.
+        path: open by ``/dev/hidraw*`` path instead.
+        device: an already opened ``pyspacemouse.SpaceMouseDevice`` (tests build one over a fake
+            HID object); the other open arguments are then ignored.
+        poll_hz: read rate; the SpaceMouse reports at up to ~120 Hz.
+    """
+
+    def __init__(self, mapping: TeleopMapping | None = None, button_for_jaw: Sequence[int] = (0, 1),
+                 device_name: str | None = None, path: str | None = None, device: Any = None,
+                 poll_hz: float = 250.0, clock: Callable[[], float] = time.monotonic):
+        self.mapping = mapping or TeleopMapping()
+        self.toggler = JawToggler(button_for_jaw)
+        self.device_name, self.path, self.device = device_name, path, device
+        self.poll_s = 1.0 / poll_hz
+        self.clock = clock
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._command = TeleopCommand(clock(), np.zeros(3), (0, 0))
+
+    def start(self) -> "SpaceMouseTeleop":
+        if self._thread is not None:
+            return self
+        if self.device is None:
+            self.device = self._open()
+        self._stop.clear()
+        self._read_once()  # fail here, in the caller's thread, if the device cannot be read
+        self._thread = threading.Thread(target=self._run, name="spacemouse", daemon=True)
+        self._thread.start()
+        return self
+
+    def _open(self):
+        try:
+            import pyspacemouse
+            from pyspacemouse import AxisConvention
+
+            if self.path is not None:
+                return pyspacemouse.open_by_path(self.path, axis_convention=AxisConvention.HID_Z_UP)
+            return pyspacemouse.open(device=self.device_name,
+                                     axis_convention=AxisConvention.HID_Z_UP)
+        except (RuntimeError, ValueError, FileNotFoundError, OSError, AttributeError) as e:
+            raise TeleopError(f"cannot open a SpaceMouse ({e}): plug it in, or {HID_HINT}") from e
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=1.0)
+            self._thread = None
+        if self.device is not None:
+            try:
+                self.device.close()
+            except Exception:  # noqa: BLE001 - a device unplugged mid-session may fail to close
+                pass
+        with self._lock:
+            c = self._command
+            self._command = TeleopCommand(self.clock(), np.zeros(3), c.jaws, c.buttons, ok=False)
+
+    def __enter__(self) -> "SpaceMouseTeleop":
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+    def get(self) -> TeleopCommand:
+        with self._lock:
+            return self._command
+
+    def reset(self, jaws: tuple[int, int] = (0, 0)) -> None:
+        with self._lock:
+            self.toggler.reset(jaws)
+            c = self._command
+            self._command = TeleopCommand(c.t_s, c.v_xyz_mps, self.toggler.jaws, c.buttons, c.ok)
+
+    def _read_once(self) -> None:
+        state = self.device.read()
+        buttons = tuple(int(b) for b in state.buttons)
+        v = self.mapping.velocity((state.x, state.y, state.z))
+        with self._lock:
+            jaws = self.toggler.update(buttons)
+            self._command = TeleopCommand(self.clock(), v, jaws, buttons)
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            try:
+                self._read_once()
+            except Exception as e:  # noqa: BLE001 - any HID failure: stop the arm, report
+                log.error("SpaceMouse read failed (%s): velocity set to zero", e)
+                with self._lock:
+                    c = self._command
+                    self._command = TeleopCommand(self.clock(), np.zeros(3), c.jaws, c.buttons,
+                                                  ok=False)
+                return
+            self._stop.wait(self.poll_s)
+
+
+class ScriptedTeleop:
+    """Replays ``(t_s, v_xyz_mps, buttons)`` steps (times from ``start()``) for tests and demos.
+
+    Each step holds until the next. The last step marks the end: from its time on the velocity is
+    zero and ``done`` is True (its buttons still count). Buttons go through the same rising-edge toggler as the SpaceMouse, step by step, so a press
+    lasting one step is never missed however rarely ``get()`` is called.
+    """
+
+    def __init__(self, script: Sequence[tuple[float, Sequence[float], Sequence[int]]],
+                 button_for_jaw: Sequence[int] = (0, 1), clock: Callable[[], float] = time.monotonic,
+                 source: str = "script"):
+        self.steps = [self._check_step(i, s, source) for i, s in enumerate(script)]
+        if not self.steps:
+            raise TeleopError(f"{source}: the teleop script has no steps")
+        times = [s[0] for s in self.steps]
+        if any(b < a for a, b in zip(times, times[1:])):
+            raise TeleopError(f"{source}: step times must not decrease")
+        self.toggler = JawToggler(button_for_jaw)
+        self.clock = clock
+        self._t0: float | None = None
+        self._next = 0
+        self._current = (np.zeros(3), tuple(int(b) for b in self.steps[0][2]))
+        self._lock = threading.Lock()
+
+    @staticmethod
+    def _check_step(i: int, step, source: str):
+        try:
+            t, v, buttons = step
+            v = np.asarray(v, dtype=np.float64).reshape(3)
+            buttons = tuple(int(b) for b in buttons)
+            if not np.all(np.isfinite(v)):
+                raise ValueError("non-finite velocity")
+            return float(t), v, buttons
+        except (TypeError, ValueError) as e:
+            raise TeleopError(f"{source}: step {i} must be [t_s, [vx, vy, vz], [buttons...]] "
+                              f"({e})") from e
+
+    @classmethod
+    def from_file(cls, path: str | Path, **kwargs) -> "ScriptedTeleop":
+        """Load a JSON list of ``[t_s, [vx, vy, vz], [b0, b1]]`` (or ``{"t", "v", "buttons"}``)."""
+        path = Path(path)
+        try:
+            raw = json.loads(path.read_text())
+        except (OSError, json.JSONDecodeError) as e:
+            raise TeleopError(f"{path}: cannot read the teleop script ({e})") from e
+        steps = [(s["t"], s["v"], s.get("buttons", ())) if isinstance(s, dict) else s for s in raw]
+        return cls(steps, source=str(path), **kwargs)
+
+    def start(self) -> "ScriptedTeleop":
+        self._t0 = self.clock()
+        return self
+
+    def stop(self) -> None:
+        pass
+
+    def __enter__(self) -> "ScriptedTeleop":
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+    @property
+    def done(self) -> bool:
+        self.get()
+        return self._next >= len(self.steps)
+
+    def reset(self, jaws: tuple[int, int] = (0, 0)) -> None:
+        with self._lock:
+            self.toggler.reset(jaws)
+
+    def get(self) -> TeleopCommand:
+        with self._lock:
+            now = self.clock()
+            if self._t0 is None:
+                self._t0 = now
+            elapsed = now - self._t0
+            while self._next < len(self.steps) and self.steps[self._next][0] <= elapsed:
+                _, v, buttons = self.steps[self._next]
+                self.toggler.update(buttons)
+                self._current = (v, buttons)
+                self._next += 1
+            v, buttons = self._current
+            if self._next >= len(self.steps):
+                v = np.zeros(3)
+            return TeleopCommand(now, v.copy(), self.toggler.jaws, buttons)
