@@ -80,6 +80,14 @@ def test_lost_ack_is_retried_with_the_same_seq(fake, jaws):
     assert jaws.state().faults == JawFault.NONE
 
 
+def test_late_ack_matches_its_retry(fake, jaws):
+    fake.reply_delay_s = 0.08  # every reply arrives after the 50 ms ack timeout
+    assert jaws.set(1, 1) is True  # the retry reuses the seq, so the late OK still counts
+    sent = [line for line in fake.received if line.startswith("J ")]
+    assert len(sent) >= 2 and len(set(sent)) == 1
+    fake.reply_delay_s = 0.0
+
+
 def test_ack_timeout_is_bounded_and_flagged(fake, jaws):
     fake.drop_replies(3, "OK")  # the first try and both retries go unanswered
     t0 = time.monotonic()
@@ -172,6 +180,26 @@ def test_state_never_waits_on_the_port(fake, jaws):
         jaws.state()
         worst = max(worst, time.perf_counter() - t0)
     assert worst < jaws.ack_timeout_s, worst  # far below any port wait (GIL switches aside)
+
+
+def test_fake_board_as_a_subprocess(tmp_path):
+    import signal
+    import subprocess
+    import sys
+
+    link = tmp_path / "ttyJAWS"
+    proc = subprocess.Popen([sys.executable, "-m", "diffusion_policy.env.real.fake_arduino",
+                             "--link", str(link), "--watchdog-ms", "300"],
+                            stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline().strip() == str(link)
+        with SerialJaws(str(link), **FAST) as jaws:
+            assert jaws.banner["wd_ms"] == "300"
+            assert jaws.set(1, 0) and jaws.state().jaws == (1, 0)
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=10) == 0
+    assert not link.exists()
 
 
 # ---- jaws: set-up errors -----------------------------------------------------------------------
@@ -491,6 +519,15 @@ def test_pipe_and_scripted_keys():
     assert [e.command for e in scripted.poll()] == [
         Command.STOP_SAVE, Command.DELETE_REQUEST, Command.DELETE_CONFIRM]
     assert scripted.done
+    now[0] = 0.0
+    spec = ScriptedKeys.from_spec("0.5:c, 3:s 3.5:backspace 3.6:y 4:2", clock=lambda: now[0])
+    spec.start()
+    now[0] = 10.0
+    assert [(e.command, e.label) for e in spec.poll()] == [
+        (Command.START, None), (Command.STOP_SAVE, None), (Command.DELETE_REQUEST, None),
+        (Command.DELETE_CONFIRM, None), (Command.LABEL, FAILURE_REASONS[0])]
+    with pytest.raises(KeyboardError, match="seconds:key"):
+        ScriptedKeys.from_spec("3:enter")
 
     assert set(LABEL_KEYS.values()) == {"success", *FAILURE_REASONS}
     assert all(reason in KEY_HELP for reason in FAILURE_REASONS)

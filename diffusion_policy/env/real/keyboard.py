@@ -49,6 +49,9 @@ LABEL_KEYS: dict[str, str] = {"1": "success",
                               **{str(i + 2): r for i, r in enumerate(FAILURE_REASONS)}}
 assert len(LABEL_KEYS) <= 10, "more failure reasons than digit keys"
 
+DELETE_PROMPT = "delete the last episode? [y/n]"  # show it on Command.DELETE_REQUEST
+KEY_NAMES = {"backspace": "\x7f", "bs": "\x7f"}  # for ScriptedKeys.from_spec
+
 KEY_HELP = "\n".join(
     ["keys: c start | s stop + save | Backspace delete last episode (y/n) | q quit",
      "trial labels: " + " | ".join(f"{k} {v}" for k, v in LABEL_KEYS.items())])
@@ -238,6 +241,23 @@ class ScriptedKeys(_QueuedSource):
         self.clock = clock
         self._t0: float | None = None
         self._next = 0
+
+    @classmethod
+    def from_spec(cls, spec: str, **kwargs) -> "ScriptedKeys":
+        """Parse ``"0.5:c 3.0:s 3.5:backspace 3.6:y 4:q"`` (seconds:key, key a character or
+        ``backspace``), e.g. from a ``--keys`` command-line option."""
+        script = []
+        for item in spec.replace(",", " ").split():
+            t, sep, key = item.partition(":")
+            key = KEY_NAMES.get(key.lower(), key)
+            try:
+                if not sep or len(key) != 1:
+                    raise ValueError(item)
+                script.append((float(t), key))
+            except ValueError as e:
+                raise KeyboardError(f"key script item {item!r}: write seconds:key, e.g. 2.5:s or "
+                                    "3:backspace") from e
+        return cls(script, **kwargs)
 
     def start(self) -> "ScriptedKeys":
         self._t0 = self.clock()
