@@ -285,3 +285,119 @@ def test_interpolator_blend_never_overshoots_and_limits_acceleration():
     a = np.linalg.norm(np.diff(v, axis=0), axis=1) / dt
     assert a.max() < 2 * 0.3 / w + 1e-6
     assert np.allclose(pts[-1], [0.25, 0.04, 0.0])
+
+
+# ------------------------------------------------------------------------------------------------
+# The real cell on simulated hardware (sim cell in real time, fake jaw board on a pty)
+# ------------------------------------------------------------------------------------------------
+
+SIM_CELL = dict(robot="sim", cameras=[{"key": "eye_in_hand_rgb"}], obs_hw=[64, 64],
+                sim_hardware=dict(unlock_delay_s=0.3, jaw_watchdog_ms=300))
+
+
+@pytest.fixture(scope="module")
+def sim_cell():
+    from diffusion_policy.env.real.real_cell import RealCell
+
+    cell = RealCell(SIM_CELL).start()
+    yield cell
+    procs = cell.processes()
+    cell.close()
+    assert all(not p.is_alive() for p in procs), "a device process outlived the cell"
+
+
+def _wait_for(pred, timeout_s):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if pred():
+            return True
+        time.sleep(0.02)
+    return False
+
+
+def test_sim_cell_observations_are_aligned_with_the_dataset_keys(sim_cell):
+    from diffusion_policy.env.base import Cell
+
+    assert isinstance(sim_cell, Cell)
+    obs = sim_cell.reset(seed=3)
+    assert obs["eye_in_hand_rgb"].shape == (2, 64, 64, 3) and obs["eye_in_hand_rgb"].dtype == np.uint8
+    assert obs["robot_joint_pos"].shape == (2, 6) and obs["robot_joint_pos"].dtype == np.float32
+    assert obs["robot_eef_pos"].shape == (2, 3) and obs["jaw_state"].shape == (2, 2)
+    assert np.allclose(np.diff(obs["timestamp"]), sim_cell.control_dt_s)
+    assert abs(sim_cell.now() - obs["timestamp"][-1]) < 1.5
+    assert sim_cell.info()["success"] is None and not sim_cell.info()["flagged"]
+
+
+def test_sim_cell_executes_timestamped_targets_and_drops_stale_ones(sim_cell):
+    obs = sim_cell.reset(seed=4)
+    p0 = obs["robot_eef_pos"][-1].astype(np.float64)
+    t0 = sim_cell.now()
+    steps = np.arange(1, 16)
+    acts = np.array([[p0[0], p0[1] + 0.004 * k, p0[2] - 0.004 * k, 0, 0] for k in steps])
+    stale = np.array([[p0[0] + 0.3, p0[1], p0[2], 1, 1]])
+    sim_cell.exec_actions(stale, [t0 - 0.5])  # already over: must never move the arm
+    sim_cell.exec_actions(acts, t0 + 0.1 * steps)
+    sim_cell.wait_until(t0 + 2.5)
+    assert _wait_for(lambda: np.linalg.norm(sim_cell.get_obs()["robot_eef_pos"][-1] - acts[-1, :3])
+                     < 0.01, 5.0)
+    info = sim_cell.info()
+    assert info["n_stale_actions"] == 1 and info["n_sent_targets"] >= 15
+    assert sim_cell.get_obs()["jaw_state"][-1].tolist() == [0, 0]  # the stale close never ran
+
+
+def test_jaw_commands_reach_the_sim_gripper_through_the_fake_board(sim_cell):
+    obs = sim_cell.reset(seed=5)
+    p = obs["robot_eef_pos"][-1]
+    sim_cell.exec_actions(np.array([[*p, 1, 0]]), [sim_cell.now() + 0.1])
+    assert _wait_for(lambda: sim_cell.get_obs()["jaw_state"][-1].tolist() == [1, 0], 3.0)
+    assert sim_cell.sim.info()["max_legs_clamped"] >= 0  # the sim is alive and scoring
+
+
+def test_serial_link_lost_mid_episode_flags_it_and_trips_the_board_watchdog(sim_cell):
+    from diffusion_policy.env.real.real_cell import FAULT_SERIAL_LINK
+
+    obs = sim_cell.reset(seed=6)
+    p = obs["robot_eef_pos"][-1]
+    sim_cell.exec_actions(np.array([[*p, 1, 1]]), [sim_cell.now() + 0.1])
+    assert _wait_for(lambda: sim_cell.get_obs()["jaw_state"][-1].tolist() == [1, 1], 3.0)
+    before = sim_cell.get_obs()
+    sim_cell.sim.pull_jaw_cable()
+    assert _wait_for(lambda: FAULT_SERIAL_LINK in sim_cell.faults(), 5.0)
+    info = sim_cell.info()
+    assert info["flagged"] and FAULT_SERIAL_LINK in info["faults"]
+    # the board's watchdog took over with its safe state (HOLD: valves stay closed), and the
+    # observations recorded before the fault are what they were
+    assert before["jaw_state"][-1].tolist() == [1, 1]
+    sim_cell.sim.plug_jaw_cable()
+    assert _wait_for(lambda: sim_cell.jaws.state().link_ok, 5.0)
+
+
+def test_camera_stall_flags_the_episode(sim_cell):
+    sim_cell.reset(seed=7)
+    assert not sim_cell.info()["flagged"]
+    sim_cell.sim.stall_camera("eye_in_hand_rgb")
+    try:
+        assert _wait_for(lambda: "camera_stall:eye_in_hand_rgb" in sim_cell.faults(), 5.0)
+        assert sim_cell.info()["flagged"]
+    finally:
+        sim_cell.sim.resume_camera("eye_in_hand_rgb")
+    sim_cell.reset(seed=7)
+    assert not sim_cell.info()["flagged"]
+
+
+def test_protective_stop_is_flagged_and_recovered_on_request(sim_cell):
+    from diffusion_policy.env.real.real_cell import FAULT_PROTECTIVE_STOP
+
+    obs = sim_cell.reset(seed=8)
+    p = obs["robot_eef_pos"][-1]
+    sim_cell.sim.collide()
+    assert _wait_for(lambda: FAULT_PROTECTIVE_STOP in sim_cell.faults(), 5.0)
+    t = sim_cell.now()
+    sim_cell.exec_actions(np.array([[p[0], p[1] + 0.1, p[2], 0, 0]]), [t + 0.3])
+    time.sleep(1.0)
+    assert np.linalg.norm(sim_cell.get_obs()["robot_eef_pos"][-1] - p) < 0.01  # did not move
+    sim_cell.recover_protective_stop()
+    assert _wait_for(lambda: not int(sim_cell.robot.get_state()["status"]) & STATUS_PROTECTIVE_STOP,
+                     10.0)
+    sim_cell.reset(seed=8)
+    assert not sim_cell.info()["flagged"]

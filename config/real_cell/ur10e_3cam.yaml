@@ -1,0 +1,30 @@
+# The real cell: UR10e over ur_rtde, three RealSense D435/D415, the jaw-valve board over USB.
+# `robot` (top level of demo_real/eval_real) picks real hardware or the simulated stand-in.
+robot: ${robot}
+control_hz: 10
+n_obs_steps: 2
+obs_hw: [96, 96]
+cameras:                      # serials: rs-enumerate-devices -s (docs/hardware.md)
+  - {key: eye_in_hand_rgb, serial: null, width: 640, height: 480, fps: 30}
+  - {key: left_rgb, serial: null, width: 640, height: 480, fps: 30}
+  - {key: right_rgb, serial: null, width: 640, height: 480, fps: 30}
+ur10e:
+  ip: 192.168.1.102
+  frequency_hz: 250           # 500 allowed on e-Series
+  lookahead_s: 0.1
+  gain: 300
+  max_speed_mps: 0.3
+  max_accel_mps2: 1.5
+  workspace_low_m: [0.3, -0.6, 0.005]
+  workspace_high_m: [1.0, 0.6, 0.9]
+  tcp_offset: [0.0, 0.0, 0.20, 0.0, 0.0, 0.0]   # flange -> jaw centre
+  payload_kg: 4.0                               # dual-jaw pneumatic gripper
+  payload_cog_m: [0.0, 0.0, 0.08]
+  watchdog_timeout_s: 0.5
+jaws: {port: null, serial_number: null}         # null: found by USB VID:PID
+home_pos_m: [0.62, 0.0, 0.30]
+rehang: {}                    # RehangConfig fields: set shackle_pos_m for your line
+sim_hardware:                 # robot=sim only
+  seed: 0
+  unlock_delay_s: 5.0
+  cell: {}

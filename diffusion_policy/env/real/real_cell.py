@@ -1,0 +1,418 @@
+"""The real ChicGrasp cell behind the ``Cell`` protocol: UR10e + RealSense cameras + jaw board.
+
+Each device runs in its own process (robot, one per camera; the jaw driver in a thread) and meets
+this class in shared-memory rings with wall-clock timestamps. ``exec_actions`` only schedules:
+a feeder thread hands each target to the controller shortly before its time and drops the ones
+whose time has passed (latency compensation). ``get_obs`` aligns the newest frames of every
+device on the control clock. Faults (camera stall, jaw link lost, protective stop) are latched
+and reported by ``info()``; the cell never decides success (the operator labels it).
+
+``robot: sim`` builds the same processes on simulated hardware (``sim_hardware.py``).
+"""
+from __future__ import annotations
+
+import collections
+import dataclasses
+import logging
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from diffusion_policy.action import JAWS, POS, RehangConfig, binarize_jaws
+from diffusion_policy.env.base import RGB_KEYS
+from diffusion_policy.env.real.realsense import (CameraConfig, CameraProcess, RealSenseSource,
+                                                 SimFrameSource)
+from diffusion_policy.env.real.ur10e_controller import (STATUS_PROTECTIVE_STOP,
+                                                        STATUS_WATCHDOG_HOLD, RobotConfig,
+                                                        UR10eController)
+
+log = logging.getLogger("chicgrasp.real_cell")
+
+FAULT_PROTECTIVE_STOP = "protective_stop"
+FAULT_SERIAL_LINK = "serial_link_lost"
+FAULT_JAW_WATCHDOG = "jaw_watchdog"
+FAULT_CAMERA_STALL = "camera_stall"  # reported as camera_stall:<key>
+FAULT_CONTROLLER = "controller_exited"
+
+
+@dataclass
+class RealCellConfig:
+    """Config group ``cell`` of demo_real/eval_real (see config/real_cell.yaml)."""
+
+    robot: str = "real"  # real | sim
+    control_hz: float = 10.0
+    n_obs_steps: int = 2
+    cameras: list = field(default_factory=lambda: [{"key": k} for k in RGB_KEYS])
+    obs_hw: tuple = (96, 96)
+    ur10e: dict = field(default_factory=dict)  # RobotConfig fields
+    jaws: dict = field(default_factory=dict)  # SerialJaws keywords (port, serial_number, ...)
+    sim_hardware: dict = field(default_factory=dict)  # SimHardwareConfig fields (robot=sim)
+    home_pos_m: tuple = (0.62, 0.0, 0.30)
+    home_speed_mps: float = 0.1
+    rehang: dict = field(default_factory=dict)  # RehangConfig fields (real shackle position)
+    lead_s: float = 0.25  # targets are handed to the controller this long before their time
+    feeder_period_s: float = 0.01
+
+    @classmethod
+    def from_dict(cls, d) -> "RealCellConfig":
+        d = dict(d or {})
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - names)
+        if unknown:
+            raise ValueError(f"cell config: unknown key(s) {unknown}; known: {sorted(names)}")
+        cfg = cls(**d)
+        if cfg.robot not in ("real", "sim"):
+            raise ValueError(f"cell.robot={cfg.robot!r}: use real or sim")
+        if cfg.n_obs_steps < 1 or not 1 <= cfg.control_hz <= 100:
+            raise ValueError("cell.n_obs_steps must be >= 1 and cell.control_hz in [1, 100]")
+        keys = [c["key"] if isinstance(c, dict) else c for c in cfg.cameras]
+        bad = [k for k in keys if k not in RGB_KEYS]
+        if bad:
+            raise ValueError(f"cell.cameras: unknown key(s) {bad}; use {list(RGB_KEYS)}")
+        return cfg
+
+
+class _Schedule:
+    """Timestamped targets waiting for the feeder (sorted by time)."""
+
+    def __init__(self):
+        self.times = np.zeros(0)
+        self.actions = np.zeros((0, 5))
+        self.lock = threading.Lock()
+
+    def add(self, actions, times):
+        with self.lock:
+            t = np.concatenate([self.times[self.times < times[0]], times])
+            a = np.concatenate([self.actions[self.times < times[0]], actions])
+            self.times, self.actions = t, a
+
+    def pop_until(self, t_s: float):
+        with self.lock:
+            n = int(np.searchsorted(self.times, t_s, side="right"))
+            out = self.times[:n], self.actions[:n]
+            self.times, self.actions = self.times[n:], self.actions[n:]
+            return out
+
+    def clear(self):
+        with self.lock:
+            self.times, self.actions = np.zeros(0), np.zeros((0, 5))
+
+    def __len__(self):
+        return len(self.times)
+
+
+class RealCell:
+    """See the module docstring. Use as a context manager (``start()``/``close()``)."""
+
+    def __init__(self, cfg: RealCellConfig | dict):
+        self.cfg = cfg if isinstance(cfg, RealCellConfig) else RealCellConfig.from_dict(cfg)
+        self.control_dt_s = 1.0 / self.cfg.control_hz
+        self.camera_keys = [c["key"] if isinstance(c, dict) else c for c in self.cfg.cameras]
+        self.sim = None
+        self.robot: UR10eController | None = None
+        self.cameras: dict[str, CameraProcess] = {}
+        self.jaws = None
+        self.rehang_config = RehangConfig(**self.cfg.rehang)
+        self.home_pos_m = np.asarray(self.cfg.home_pos_m, dtype=np.float64)
+        self._schedule = _Schedule()
+        self._pending_jaws: collections.deque = collections.deque()
+        self._jaw_hist: collections.deque = collections.deque(maxlen=512)
+        self._faults: set[str] = set()
+        self._label: tuple[bool | None, str | None] = (None, None)
+        self._n_stale = 0
+        self._n_sent = 0
+        self._commanded = np.zeros(5)
+        self._feeder: threading.Thread | None = None
+        self._stop = threading.Event()
+        self._lock = threading.Lock()
+        self.latency_log: collections.deque = collections.deque(maxlen=4096)
+
+    # ------------------------------------------------------------------ lifecycle
+    def start(self) -> "RealCell":
+        from diffusion_policy.env.real.jaws import SerialJaws
+
+        cfg = self.cfg
+        try:
+            robot_cfg = dict(cfg.ur10e)
+            if cfg.robot == "sim":
+                from diffusion_policy.env.real.sim_hardware import SimHardware, SimHardwareConfig
+
+                sh = dict(cfg.sim_hardware)
+                cell_cfg = dict(sh.get("cell", {}))
+                cell_cfg.setdefault("cameras", list(self.camera_keys))
+                cell_cfg.setdefault("image_hw", list(cfg.obs_hw))
+                cell_cfg.setdefault("control_hz", cfg.control_hz)
+                cell_cfg.setdefault("n_obs_steps", 1)
+                cell_cfg.setdefault("render_shadows", False)
+                sh["cell"] = cell_cfg
+                sh_cfg = SimHardwareConfig.from_dict(sh)
+                self.sim = SimHardware(sh_cfg).start()
+                h = self.sim.handles
+                robot_cfg.update(backend="sim", sim_link=h.robot,
+                                 workspace_low_m=h.workspace_low_m,
+                                 workspace_high_m=h.workspace_high_m)
+                self.home_pos_m = np.asarray(h.home_pos_m)
+                if not cfg.rehang:
+                    self.rehang_config = RehangConfig(**h.rehang)
+                for key in self.camera_keys:
+                    cam_cfg = CameraConfig(key=key, fps=int(round(1.0 / h.control_dt_s)),
+                                           obs_hw=tuple(cfg.obs_hw),
+                                           stale_after_s=sh_cfg.camera_stale_after_s)
+                    self.cameras[key] = CameraProcess(cam_cfg, SimFrameSource(h.cameras[key]))
+                jaw_kwargs = {"port": h.jaw_port}
+            else:
+                for c in cfg.cameras:
+                    c = dict(c) if isinstance(c, dict) else {"key": c}
+                    c.setdefault("obs_hw", tuple(cfg.obs_hw))
+                    cam_cfg = CameraConfig(**c)
+                    cam_cfg.validate()
+                    self.cameras[cam_cfg.key] = CameraProcess(cam_cfg, RealSenseSource(cam_cfg))
+                jaw_kwargs = dict(cfg.jaws)
+            robot_cfg = RobotConfig.from_dict(robot_cfg)
+            for cam in self.cameras.values():
+                cam.start()
+            self.jaws = SerialJaws(clock=time.time, **jaw_kwargs).start()
+            # the robot last, and the feeder (its watchdog keep-alive) right after it
+            self.robot = UR10eController(robot_cfg).start()
+            self._stop.clear()
+            self._feeder = threading.Thread(target=self._feed, name="real-cell-feeder",
+                                            daemon=True)
+            self._feeder.start()
+        except BaseException:
+            self.close()
+            raise
+        return self
+
+    def close(self) -> None:
+        """Stop every device process (the arm parks; the jaws keep their state)."""
+        self._stop.set()
+        if self._feeder is not None:
+            self._feeder.join(2.0)
+            self._feeder = None
+        if self.robot is not None:
+            self.robot.stop()
+            self.robot = None
+        if self.jaws is not None:
+            self.jaws.stop()
+            self.jaws = None
+        for cam in self.cameras.values():
+            cam.stop()
+        self.cameras = {}
+        if self.sim is not None:
+            self.sim.stop()
+            self.sim = None
+
+    def __enter__(self):
+        return self.start()
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def processes(self) -> list:
+        """Every child process of this cell (for shutdown checks)."""
+        procs = [c.process for c in self.cameras.values()]
+        if self.robot is not None:
+            procs.append(self.robot.process)
+        if self.sim is not None:
+            procs.append(self.sim.process)
+        return procs
+
+    # ------------------------------------------------------------------ feeder thread
+    def _feed(self) -> None:
+        last_keepalive = 0.0
+        while not self._stop.wait(self.cfg.feeder_period_s):
+            now = time.time()
+            try:
+                times, actions = self._schedule.pop_until(now + self.cfg.lead_s)
+                for t, a in zip(times, actions):
+                    if t < now:  # its time has passed: executing it late would only lag
+                        self._n_stale += 1
+                        continue
+                    self.robot.schedule_waypoint(a[POS], t)
+                    self._n_sent += 1
+                    self._pending_jaws.append((t, a[JAWS].copy()))
+                    last_keepalive = now
+                if now - last_keepalive > 0.05:
+                    self.robot.keepalive()
+                    last_keepalive = now
+                while self._pending_jaws and self._pending_jaws[0][0] <= now:
+                    t, jaws = self._pending_jaws.popleft()
+                    self.jaws.set(int(jaws[0]), int(jaws[1]), wait=False)
+                    self._commanded[JAWS] = jaws
+                st = self.jaws.state()
+                self._jaw_hist.append((now, st.as_obs()))
+                self._check_faults(now, st)
+            except Exception as e:  # never let the feeder die silently
+                log.error("real cell feeder: %s", e)
+                with self._lock:
+                    self._faults.add(f"feeder_error:{type(e).__name__}")
+
+
+    def _check_faults(self, now: float, jaw_state) -> None:
+        from diffusion_policy.env.real.jaws import JawFault
+
+        new = set()
+        if self.robot is not None:
+            if not self.robot.alive:
+                new.add(FAULT_CONTROLLER)
+            elif self.robot.state_ring.count:
+                if int(self.robot.get_state()["status"]) & STATUS_PROTECTIVE_STOP:
+                    new.add(FAULT_PROTECTIVE_STOP)
+        if jaw_state.faults & (JawFault.LINK_LOST | JawFault.ACK_TIMEOUT) or not jaw_state.link_ok:
+            new.add(FAULT_SERIAL_LINK)
+        if jaw_state.faults & JawFault.WATCHDOG or jaw_state.mode == "SAFE":
+            new.add(FAULT_JAW_WATCHDOG)
+        for key, cam in self.cameras.items():
+            if cam.health(now)["stale"]:
+                new.add(f"{FAULT_CAMERA_STALL}:{key}")
+        fresh = new - self._faults
+        if fresh:
+            log.warning("real cell: fault(s) %s", ", ".join(sorted(fresh)))
+            with self._lock:
+                self._faults |= fresh
+
+    # ------------------------------------------------------------------ Cell protocol
+    def now(self) -> float:
+        return time.time()
+
+    def wait_until(self, t_s: float) -> None:
+        while True:
+            remaining = t_s - time.time()
+            if remaining <= 0:
+                return
+            time.sleep(min(remaining, 0.05))
+
+    def exec_actions(self, actions: np.ndarray, timestamps: np.ndarray) -> None:
+        """Schedule targets at wall-clock times; replaces anything scheduled from the first on."""
+        actions = np.asarray(actions, dtype=np.float64).reshape(-1, 5).copy()
+        timestamps = np.asarray(timestamps, dtype=np.float64).reshape(-1)
+        if len(actions) != len(timestamps):
+            raise ValueError(f"exec_actions got {len(actions)} actions, {len(timestamps)} times")
+        actions[:, JAWS] = binarize_jaws(np.nan_to_num(actions[:, JAWS]), "bit")
+        fresh = timestamps >= time.time()
+        self._n_stale += int(np.sum(~fresh))
+        if fresh.any():
+            self._schedule.add(actions[fresh], timestamps[fresh])
+            self._commanded = actions[fresh][-1].copy()
+
+    def get_obs(self, n_obs_steps: int | None = None) -> dict[str, np.ndarray]:
+        n = n_obs_steps or self.cfg.n_obs_steps
+        dt = self.control_dt_s
+        cam_frames = {}
+        latest = []
+        for key, cam in self.cameras.items():
+            k = min(cam.ring.capacity - 1, max(4, int(np.ceil(n * dt * cam.cfg.fps)) + 4))
+            cam_frames[key] = cam.ring.get_last_k(k)
+            latest.append(float(cam_frames[key]["timestamp"][-1]))
+        t_last = min(latest) if latest else time.time()
+        t_obs = t_last - dt * np.arange(n - 1, -1, -1)
+        obs = {}
+        for key, f in cam_frames.items():
+            idx = [_nearest(f["timestamp"], t) for t in t_obs]
+            obs[key] = f["rgb"][idx]
+        k = min(self.robot.state_ring.capacity - 1,
+                int(np.ceil((n * dt + 0.1) * self.robot.cfg.frequency_hz)))
+        s = self.robot.get_state_k(k)
+        idx = [_nearest(s["timestamp"], t) for t in t_obs]
+        obs["robot_joint_pos"] = s["robot_joint_pos"][idx].astype(np.float32)
+        obs["robot_eef_pos"] = s["robot_eef_pos"][idx].astype(np.float32)
+        hist = list(self._jaw_hist)
+        if hist:
+            jt = np.array([h[0] for h in hist])
+            obs["jaw_state"] = np.stack([hist[_nearest(jt, t)][1] for t in t_obs])
+        else:
+            obs["jaw_state"] = np.tile(self.jaws.state().as_obs(), (n, 1))
+        obs["jaw_state"] = obs["jaw_state"].astype(np.float32)
+        obs["timestamp"] = t_obs
+        return obs
+
+    def reset(self, seed: int | None = None, **options: Any) -> dict[str, np.ndarray]:
+        """Open the jaws, go home, clear faults; sim: a new carcass (``exemplar`` option)."""
+        unknown = sorted(set(options) - {"exemplar", "timeout_s"})
+        if unknown:
+            raise ValueError(f"real cell reset: unknown option(s) {unknown}; valid: exemplar")
+        self._schedule.clear()
+        self._pending_jaws.clear()
+        self.jaws.set(0, 0, wait=True)
+        self.move_to(self.home_pos_m, timeout_s=options.get("timeout_s", 30.0))
+        if self.sim is not None:
+            self.sim.reset(seed=seed, exemplar=options.get("exemplar"))
+        self.jaws.clear_faults()
+        with self._lock:
+            self._faults.clear()
+        self._label = (None, None)
+        self._n_stale = self._n_sent = 0
+        self._commanded = np.concatenate([self.home_pos_m, [0.0, 0.0]])
+        # let every device publish post-reset data before the first observation
+        t_ready = time.time() + max(self.cfg.n_obs_steps * self.control_dt_s, 0.05) + 0.05
+        self.wait_until(t_ready)
+        return self.get_obs()
+
+    def move_to(self, pos_m, speed_mps: float | None = None, timeout_s: float = 30.0,
+                tol_m: float = 0.01) -> bool:
+        """Blocking straight move at a gentle speed (homing); True once within ``tol_m``."""
+        pos_m = np.asarray(pos_m, dtype=np.float64)
+        here = self.robot.get_state()["robot_eef_pos"]
+        dist = float(np.linalg.norm(pos_m - here))
+        speed = speed_mps or self.cfg.home_speed_mps
+        now = time.time()
+        times = now + self.cfg.lead_s + np.linspace(0, dist / speed, max(2, int(dist / 0.01)))
+        path = here + (pos_m - here) * np.linspace(0, 1, len(times))[:, None]
+        jaws = np.tile(self._commanded[JAWS], (len(times), 1))
+        self.exec_actions(np.concatenate([path, jaws], axis=1), times)
+        deadline = time.time() + dist / speed + timeout_s
+        while time.time() < deadline:
+            if np.linalg.norm(self.robot.get_state()["robot_eef_pos"] - pos_m) < tol_m \
+                    and len(self._schedule) == 0:
+                return True
+            if self.faults() & {FAULT_PROTECTIVE_STOP, FAULT_CONTROLLER}:
+                return False
+            time.sleep(0.02)
+        log.warning("real cell: did not reach %s within %.0f s", np.round(pos_m, 3), timeout_s)
+        return False
+
+    def faults(self) -> set[str]:
+        with self._lock:
+            return set(self._faults)
+
+    def label(self, success: bool | None, failure_reason: str | None = None) -> None:
+        """The operator's verdict on the current trial (the real cell cannot see success)."""
+        self._label = (success, failure_reason)
+
+    def recover_protective_stop(self) -> None:
+        self.robot.recover_protective_stop()
+
+    def info(self) -> dict[str, Any]:
+        success, reason = self._label
+        faults = sorted(self.faults())
+        s = self.robot.get_state() if self.robot is not None and self.robot.state_ring.count \
+            else None
+        out = dict(success=success, failure_reason=reason, faults=faults, flagged=bool(faults),
+                   n_stale_actions=self._n_stale, n_sent_targets=self._n_sent,
+                   robot=self.cfg.robot)
+        if s is not None:
+            out.update(robot_status=int(s["status"]), n_rejected_targets=int(s["n_rejected"]),
+                       n_step_limited=int(s["n_step_limited"]),
+                       n_box_clamped=int(s["n_box_clamped"]),
+                       watchdog_hold=bool(int(s["status"]) & STATUS_WATCHDOG_HOLD))
+        if self.sim is not None:
+            out["sim_info"] = self.sim.info()
+        return out
+
+    @property
+    def commanded_action(self) -> np.ndarray:
+        """The last scheduled 5-D target (what a demo records as ``action``)."""
+        return self._commanded.copy()
+
+
+
+def _nearest(times: np.ndarray, t: float) -> int:
+    i = int(np.searchsorted(times, t))
+    if i <= 0:
+        return 0
+    if i >= len(times):
+        return len(times) - 1
+    return i if abs(times[i] - t) < abs(times[i - 1] - t) else i - 1
