@@ -14,7 +14,7 @@ import pytest
 from diffusion_policy.env.real.fake_arduino import FakeArduino
 from diffusion_policy.env.real.jaws import (JawDevice, JawError, JawFault, SerialJaws, find_port)
 
-FAST = dict(ack_timeout_s=0.05, retries=2, heartbeat_s=0.05, link_timeout_s=0.2, reconnect_s=0.05)
+FAST = dict(ack_timeout_s=0.05, retries=2, heartbeat_s=0.05, link_timeout_s=0.3, reconnect_s=0.05)
 
 
 @pytest.fixture

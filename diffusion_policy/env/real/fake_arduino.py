@@ -146,7 +146,7 @@ class FakeArduino:
 
     def __init__(self, safe_state: str = "HOLD", watchdog_ms: int = 500,
                  link_path: str | os.PathLike | None = None,
-                 on_valves: Callable[[int, int], None] | None = None, poll_s: float = 0.001):
+                 on_valves: Callable[[int, int], None] | None = None, poll_s: float = 0.005):
         self.protocol = JawProtocol(safe_state, watchdog_ms)
         self._safe_state, self._watchdog_ms = safe_state, watchdog_ms
         self.link_path = Path(link_path) if link_path is not None else None
@@ -304,8 +304,10 @@ class FakeArduino:
                 if not self._connected:
                     data = b""  # the cable is out: nothing reaches the board
                 before = (self.protocol.left, self.protocol.right)
-                notice = self.protocol.tick(self._now_ms())
-                replies = [notice] if notice else []
+                replies = []
+                # Bytes first, then the watchdog: the board's loop takes microseconds, so a line
+                # that is already here arrived in time. Ticking first would let a fake starved of
+                # CPU (a busy simulator in the same process) trip on heartbeats it has received.
                 for b in data:
                     if b == 0x0A:
                         self.received.append(self._rx_line.decode("ascii", "replace"))
@@ -315,6 +317,9 @@ class FakeArduino:
                     r = self.protocol.on_byte(b, self._now_ms())
                     if r:
                         replies.append(r)
+                notice = self.protocol.tick(self._now_ms())
+                if notice:
+                    replies.append(notice)
                 after = (self.protocol.left, self.protocol.right)
                 now = time.monotonic()
                 due = [d for d in self._delayed if d[0] <= now]

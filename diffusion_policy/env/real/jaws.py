@@ -138,7 +138,7 @@ class SerialJaws:
     def __init__(self, port: str | None = None, *, serial_number: str | None = None,
                  usb_ids: Sequence[tuple[int, int]] = UNO_R4_USB_IDS, baudrate: int = BAUDRATE,
                  ack_timeout_s: float = 0.05, retries: int = 2, heartbeat_s: float = 0.1,
-                 link_timeout_s: float = 0.35, reconnect_s: float = 0.25,
+                 link_timeout_s: float = 0.5, reconnect_s: float = 0.25,
                  handshake_timeout_s: float = 1.0, clock: Callable[[], float] = time.monotonic):
         if baudrate == 1200:
             raise ValueError("baudrate=1200 resets an Uno R4 into its bootloader: use 115200")
