@@ -512,7 +512,7 @@ def test_pipe_and_scripted_keys():
             os.close(w)
 
     now = [0.0]
-    scripted = ScriptedKeys([(0.0, "c"), (2.0, "s"), (2.5, "\x7f"), (2.6, "y")],
+    scripted = ScriptedKeys([(0.0, "c"), (2.0, "s"), (2.5, "backspace"), (2.6, "y")],
                             clock=lambda: now[0]).start()
     assert [e.command for e in scripted.poll()] == [Command.START]
     now[0] = 3.0

@@ -232,12 +232,16 @@ class DisplayKeys(_QueuedSource):
 
 
 class ScriptedKeys(_QueuedSource):
-    """Replays ``(t_s, keys)`` pairs, times from ``start()`` (tests, scripted demos)."""
+    """Replays ``(t_s, keys)`` pairs, times from ``start()`` (tests, scripted demos).
+
+    ``keys`` is one or more characters typed at once, or a name from ``KEY_NAMES``
+    (``"backspace"``), so JSON scripts need no control characters.
+    """
 
     def __init__(self, script: Sequence[tuple[float, str]],
                  clock: Callable[[], float] = time.monotonic):
         super().__init__(clock)
-        self.script = sorted((float(t), str(k)) for t, k in script)
+        self.script = sorted((float(t), KEY_NAMES.get(str(k).lower(), str(k))) for t, k in script)
         self.clock = clock
         self._t0: float | None = None
         self._next = 0
