@@ -1,0 +1,355 @@
+"""Training: train.py end to end per policy, safe checkpoints, exact resume, clear config errors.
+
+Every run trains small models for a few steps on a synthetic store written with the real
+replay buffer; train.py runs as a subprocess exactly as a user runs it.
+"""
+from __future__ import annotations
+
+import json
+import os
+import random
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from diffusion_policy.common.checkpoint import (CheckpointError, flatten_state, load_policy,
+                                                read_checkpoint, save_checkpoint,
+                                                unflatten_state)
+from diffusion_policy.common.replay_buffer import ReplayBuffer
+from diffusion_policy.workspace.train_workspace import TopKCheckpoints
+
+REPO = Path(__file__).resolve().parents[1]
+CONFIG_DIR = REPO / "config"
+ENV = {**os.environ, "WANDB_MODE": "disabled", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
+       "HYDRA_FULL_ERROR": "0", "PYTHONPATH": str(REPO)}
+
+IMAGE_HW = 20
+N_EPISODES, EPISODE_LEN = 6, 24
+
+# Small-model overrides per policy group; every run also gets COMMON.
+SMALL = {
+    "diffusion_unet": ["policy.down_dims=[16,32]", "policy.diffusion_step_embed_dim=16",
+                       "policy.num_inference_steps=4"],
+    "ibc_dfo": ["policy.hidden_dim=32", "policy.train_n_neg=32", "policy.pred_n_samples=64"],
+    "lstm_gmm": ["policy.rnn_hidden_dim=16"],
+}
+IMAGE_SMALL = [f"task.image_shape=[3,{IMAGE_HW},{IMAGE_HW}]", "policy.crop_shape=[16,16]",
+               "policy.share_rgb_model=true", "training.max_train_steps=2",
+               "training.max_val_steps=1", "dataloader.batch_size=8", "val_dataloader.batch_size=8"]
+COMMON = ["dataloader.batch_size=16", "val_dataloader.batch_size=16", "dataloader.num_workers=0",
+          "val_dataloader.num_workers=0", "task.dataset.val_ratio=0.2", "training.lr_warmup_steps=2",
+          "training.checkpoint_every=1", "training.progress=false", "training.rollout_every=0"]
+
+
+def make_store(path: Path, image: bool) -> Path:
+    """Demonstrations with learnable structure: move to a goal, then close the jaws."""
+    rb = ReplayBuffer.create_empty_zarr(path, overwrite=True)
+    rng = np.random.default_rng(0)
+    for e in range(N_EPISODES):
+        t = np.linspace(0.0, 1.0, EPISODE_LEN, dtype=np.float32)[:, None]
+        goal = rng.uniform(-0.2, 0.2, 3).astype(np.float32)
+        pos = 0.5 + goal[None] * t
+        jaws = np.concatenate([t > 0.6, t > 0.7], axis=1).astype(np.float32)
+        data = {"action": np.concatenate([pos, jaws], axis=1),
+                "robot_joint_pos": np.concatenate([pos, -pos], axis=1),
+                "robot_eef_pos": pos, "jaw_state": jaws,
+                "oracle_leg_keypoints": np.repeat(np.concatenate([goal, -goal])[None],
+                                                  EPISODE_LEN, 0)}
+        if image:
+            for key in ("eye_in_hand_rgb", "left_rgb", "right_rgb"):
+                data[key] = rng.integers(0, 255, (EPISODE_LEN, IMAGE_HW, IMAGE_HW, 3), np.uint8)
+        rb.add_episode({k: np.ascontiguousarray(v) for k, v in data.items()},
+                       meta={"exemplar": e % 3, "success": True})
+    return path
+
+
+@pytest.fixture(scope="module")
+def stores(tmp_path_factory):
+    root = tmp_path_factory.mktemp("stores")
+    return {"lowdim": make_store(root / "lowdim.zarr", image=False),
+            "image": make_store(root / "image.zarr", image=True)}
+
+
+def policy_available(group: str) -> bool:
+    return (CONFIG_DIR / "policy" / f"{group}.yaml").exists()
+
+
+needs_diffusion = pytest.mark.skipif(not policy_available("diffusion_unet"),
+                                     reason="config/policy/diffusion_unet.yaml not in the tree yet")
+
+
+def train(config: str, store: Path, run_dir: Path, *extra: str, check: bool = True,
+          timeout: float = 240) -> subprocess.CompletedProcess:
+    group = config.removeprefix("train_").rsplit("_", 1)[0]
+    overrides = [f"task.dataset_path={store}", f"hydra.run.dir={run_dir}", *COMMON,
+                 *SMALL.get(group, []), *(IMAGE_SMALL if config.endswith("_image") else []),
+                 *extra]
+    proc = subprocess.run([sys.executable, "train.py", f"--config-name={config}", *overrides],
+                          cwd=REPO, env=ENV, capture_output=True, text=True, timeout=timeout)
+    if check and proc.returncode != 0:
+        raise AssertionError(f"train.py failed ({proc.returncode}):\n{proc.stdout[-3000:]}\n"
+                             f"{proc.stderr[-5000:]}")
+    return proc
+
+
+def read_log(run_dir: Path) -> list[dict]:
+    return [json.loads(line) for line in (run_dir / "logs.jsonl").read_text().splitlines()]
+
+
+def step_records(run_dir: Path) -> list[dict]:
+    return [r for r in read_log(run_dir) if not r.get("epoch_end")]
+
+
+def lowdim_obs(batch: int = 3, n_obs_steps: int = 2) -> dict:
+    g = torch.Generator().manual_seed(1)
+    return {"robot_joint_pos": 0.5 + 0.1 * torch.randn(batch, n_obs_steps, 6, generator=g),
+            "jaw_state": torch.zeros(batch, n_obs_steps, 2),
+            "oracle_leg_keypoints": 0.1 * torch.randn(batch, n_obs_steps, 6, generator=g)}
+
+
+# --------------------------------------------------------------------------------------------
+# train.py end to end, one run per policy
+
+CONFIGS = [("train_diffusion_unet_lowdim", "lowdim"), ("train_ibc_dfo_lowdim", "lowdim"),
+           ("train_lstm_gmm_lowdim", "lowdim"), ("train_diffusion_unet_image", "image")]
+
+
+@pytest.mark.parametrize("config,kind", CONFIGS)
+def test_train_py_trains_and_checkpoint_loads(config, kind, stores, tmp_path):
+    group = config.removeprefix("train_").rsplit("_", 1)[0]
+    if not policy_available(group):
+        pytest.skip(f"config/policy/{group}.yaml not in the tree yet")
+    run_dir = tmp_path / "run"
+    proc = train(config, stores[kind], run_dir, "training.num_epochs=2")
+    assert "training summary" in proc.stdout
+    steps = step_records(run_dir)
+    assert [r["global_step"] for r in steps] == list(range(1, len(steps) + 1)) and len(steps) >= 4
+    assert all(np.isfinite(r["train_loss"]) for r in steps)
+    epochs = [r for r in read_log(run_dir) if r.get("epoch_end")]
+    assert [r["epoch"] for r in epochs] == [0, 1] and "val_loss" in epochs[-1]
+    assert "val_action_mse" in epochs[-1]
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["global_step"] == len(steps) and summary["epochs"] == 2
+    assert Path(summary["best_checkpoint"]).exists()
+    assert (run_dir / ".hydra" / "config.yaml").exists()
+
+    policy = load_policy(run_dir / "checkpoints" / "latest.ckpt", "cpu")
+    assert not policy.training
+    if kind == "lowdim":
+        obs = lowdim_obs()
+    else:
+        obs = {**{k: v for k, v in lowdim_obs().items() if k != "oracle_leg_keypoints"},
+               **{k: torch.rand(3, 2, 3, IMAGE_HW, IMAGE_HW)
+                  for k in ("eye_in_hand_rgb", "left_rgb", "right_rgb")}}
+    with torch.inference_mode():
+        out = policy.predict_action(obs)
+    assert out["action"].shape[0] == 3 and out["action"].shape[-1] == 5
+    assert set(torch.unique(out["action"][..., 3:]).tolist()) <= {0.0, 1.0}
+
+
+@needs_diffusion
+def test_train_py_help():
+    proc = subprocess.run([sys.executable, "train.py", "--help"], cwd=REPO, env=ENV,
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0 and "train_diffusion_unet_image" in proc.stdout
+
+
+# --------------------------------------------------------------------------------------------
+# save -> load, resume
+
+@needs_diffusion
+def test_load_policy_predicts_exactly_what_training_ended_with(stores, tmp_path):
+    from hydra import compose, initialize_config_dir
+
+    from diffusion_policy.workspace.train_workspace import TrainWorkspace
+
+    run_dir = tmp_path / "run"
+    overrides = [f"task.dataset_path={stores['lowdim']}", *COMMON, *SMALL["diffusion_unet"],
+                 "training.num_epochs=1", "logging.mode=disabled"]
+    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
+        cfg = compose(config_name="train_diffusion_unet_lowdim", overrides=overrides)
+    ws = TrainWorkspace(cfg, output_dir=run_dir)
+    ws.run()
+    obs = lowdim_obs()
+    trained = ws.eval_policy.eval()
+    assert ws.ema is not None and trained is ws.ema.averaged_model
+    loaded = load_policy(run_dir / "checkpoints" / "latest.ckpt", "cpu")
+    with torch.inference_mode():
+        torch.manual_seed(7)
+        expected = trained.predict_action(obs)
+        torch.manual_seed(7)
+        got = loaded.predict_action(obs)
+    for key in ("action", "action_pred"):
+        assert torch.equal(expected[key], got[key]), key
+    # the non-EMA weights and the normalizer ride along too
+    ckpt = read_checkpoint(run_dir / "checkpoints" / "latest.ckpt")
+    for name, value in ws.model.state_dict().items():
+        assert torch.equal(ckpt.model_state[name], value), name
+    assert any(k.startswith("normalizer.") for k in ckpt.model_state)
+    # inference settings are overridable at load time, and a typo is refused
+    assert load_policy(ckpt.path, overrides={"num_inference_steps": 2}).num_inference_steps == 2
+    with pytest.raises(KeyError, match="num_inference_stepz"):
+        load_policy(ckpt.path, overrides={"num_inference_stepz": 2})
+
+
+@needs_diffusion
+def test_resume_continues_step_count_and_loss_curve_exactly(stores, tmp_path):
+    args = ("train_diffusion_unet_lowdim", stores["lowdim"])
+    full, resumed = tmp_path / "full", tmp_path / "resumed"
+    train(*args, full, "training.num_epochs=4")
+    train(*args, resumed, "training.num_epochs=4", "training.stop_at_epoch=2")
+    first = step_records(resumed)
+    assert first[-1]["epoch"] == 1
+    # what a run killed mid-epoch leaves past its last checkpoint: step lines and a cut line
+    with open(resumed / "logs.jsonl", "a") as f:
+        f.write(json.dumps({"global_step": first[-1]["global_step"] + 1, "train_loss": 9.0})
+                + "\n{\"glob")
+    proc = train(*args, resumed, "training.num_epochs=4", "training.resume=true")
+    assert "resumed from" in proc.stdout
+
+    a, b = read_log(full), read_log(resumed)
+    assert [r["global_step"] for r in b if not r.get("epoch_end")] == \
+        list(range(1, len(step_records(full)) + 1))
+    assert a == b  # the killed epoch's lines are gone; every step's loss, lr and EMA decay, and every epoch's validation metrics
+
+    ck_a = read_checkpoint(full / "checkpoints" / "latest.ckpt")
+    ck_b = read_checkpoint(resumed / "checkpoints" / "latest.ckpt")
+    assert ck_a.state["global_step"] == ck_b.state["global_step"] == len(step_records(full))
+    assert ck_a.state["ema"] == ck_b.state["ema"]
+    assert ck_a.state["lr_scheduler"] == ck_b.state["lr_scheduler"]
+    for name in ck_a.model_state:
+        assert torch.equal(ck_a.model_state[name], ck_b.model_state[name]), name
+        assert torch.equal(ck_a.ema_state[name], ck_b.ema_state[name]), name
+    names = lambda ck: [Path(e["path"]).name for e in ck.state["topk"]["entries"]]  # noqa: E731
+    assert names(ck_a) == names(ck_b) and len(names(ck_a)) == 3
+    assert sorted(p.name for p in (resumed / "checkpoints").glob("epoch=*.ckpt")) == \
+        sorted(names(ck_b))
+
+
+# --------------------------------------------------------------------------------------------
+# checkpoints survive SIGKILL
+
+WRITER = textwrap.dedent("""
+    import sys, torch
+    from diffusion_policy.common.checkpoint import save_checkpoint
+    path = sys.argv[1]
+    for version in range(10**6):
+        big = {f"layer{i}.weight": torch.full((256, 1024), float(version)) for i in range(8)}
+        save_checkpoint(path, model_state=big, config={"version": version},
+                        state={"version": version, "rng": torch.get_rng_state()},
+                        ema_state={"w": torch.full((4,), float(version))})
+        print(version, flush=True)
+""")
+
+
+def test_sigkill_during_checkpoint_write_keeps_previous_checkpoint(tmp_path):
+    script = tmp_path / "writer.py"
+    script.write_text(WRITER)
+    path = tmp_path / "latest.ckpt"
+    rng = random.Random(0)
+    seen_versions = []
+    for trial in range(6):
+        proc = subprocess.Popen([sys.executable, str(script), str(path)], cwd=REPO, env=ENV,
+                                stdout=subprocess.PIPE, text=True)
+        assert proc.stdout.readline().strip() != ""  # at least one checkpoint is complete
+        time.sleep(rng.uniform(0.0, 0.4))  # each write takes ~10-50 ms: land anywhere in one
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+        proc.stdout.close()
+        ckpt = read_checkpoint(path)
+        version = ckpt.state["version"]
+        assert ckpt.config == {"version": version}
+        assert all(torch.all(t == version) for t in ckpt.model_state.values())
+        assert torch.all(ckpt.ema_state["w"] == version)
+        seen_versions.append(version)
+    # leftover temp files from killed writes are never mistaken for the checkpoint
+    assert all(p.name == "latest.ckpt" or p.name.startswith(".latest.ckpt.")
+               for p in tmp_path.iterdir() if p.name != "writer.py")
+    assert max(seen_versions) > 0
+
+
+def test_checkpoint_refuses_truncated_or_foreign_files(tmp_path):
+    good = save_checkpoint(tmp_path / "a.ckpt", model_state={"w": torch.ones(3)}, config={})
+    data = good.read_bytes()
+    (tmp_path / "cut.ckpt").write_bytes(data[: len(data) // 2])
+    with pytest.raises(CheckpointError, match="cut.ckpt"):
+        read_checkpoint(tmp_path / "cut.ckpt")
+    from safetensors.torch import save_file
+    save_file({"w": torch.ones(1)}, str(tmp_path / "other.safetensors"))
+    with pytest.raises(CheckpointError, match="not a ChicGrasp checkpoint"):
+        read_checkpoint(tmp_path / "other.safetensors")
+    with pytest.raises(CheckpointError, match="does not exist"):
+        read_checkpoint(tmp_path / "missing.ckpt")
+
+
+def test_optimizer_and_rng_state_round_trip_without_pickle():
+    model = torch.nn.Linear(4, 3)
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-3, betas=(0.9, 0.99))
+    model(torch.randn(2, 4)).sum().backward()
+    opt.step()
+    state = {"optimizer": opt.state_dict(), "np": np.random.get_state(),
+             "py": random.getstate(), "t": (1, 2.5, None, "x")}
+    tensors = {}
+    skel = flatten_state(state, "state/", tensors)
+    back = unflatten_state(json.loads(json.dumps(skel)), tensors)
+    assert back["t"] == (1, 2.5, None, "x")
+    assert back["np"][0] == "MT19937" and np.array_equal(back["np"][1], state["np"][1])
+    opt2 = torch.optim.AdamW(model.parameters(), lr=1.0)
+    opt2.load_state_dict(back["optimizer"])
+    assert opt2.param_groups[0]["lr"] == 1e-3
+    for p in model.parameters():
+        assert torch.equal(opt2.state[p]["exp_avg"], opt.state[p]["exp_avg"])
+    with pytest.raises(TypeError, match="without pickle"):
+        flatten_state({"f": object()}, "state/", {})
+
+
+def test_topk_keeps_the_best_k_and_reports_evictions():
+    topk = TopKCheckpoints("test/success_rate", mode="max", k=2)
+    assert topk.filename(3, 0.5) == "epoch=0003-test_success_rate=0.5000.ckpt"
+    assert topk.add(0.2, "a") == [] and topk.add(0.5, "b") == []
+    assert not topk.would_keep(0.1) and topk.would_keep(0.4)
+    assert topk.add(0.4, "c") == ["a"]
+    assert topk.best == {"value": 0.5, "path": "b"}
+
+
+# --------------------------------------------------------------------------------------------
+# bad config or data: one clear line
+
+def assert_one_line_error(proc, *needles):
+    assert proc.returncode != 0
+    assert "Traceback" not in proc.stderr, proc.stderr[-3000:]
+    lines = [ln for ln in proc.stderr.splitlines() if ln.startswith("error:")]
+    assert len(lines) == 1, proc.stderr[-3000:]
+    for needle in needles:
+        assert needle in lines[0], lines[0]
+
+
+@needs_diffusion
+def test_shape_mismatch_between_shape_meta_and_store_is_one_clear_error(stores, tmp_path):
+    proc = train("train_diffusion_unet_lowdim", stores["lowdim"], tmp_path / "run",
+                 "task.shape_meta.obs.robot_joint_pos.shape=[7]", check=False)
+    assert_one_line_error(proc, str(stores["lowdim"]), "robot_joint_pos", "[6]", "[7]",
+                          "shape_meta")
+
+
+@needs_diffusion
+def test_missing_store_key_is_one_clear_error(stores, tmp_path):
+    proc = train("train_diffusion_unet_lowdim", stores["lowdim"], tmp_path / "run",
+                 "+task.shape_meta.obs.oracle_carcass_pose={shape:[7],type:low_dim}",
+                 check=False)
+    assert_one_line_error(proc, str(stores["lowdim"]), "oracle_carcass_pose", "not in the store")
+
+
+@needs_diffusion
+def test_unknown_config_key_is_refused_by_name(stores, tmp_path):
+    proc = train("train_diffusion_unet_lowdim", stores["lowdim"], tmp_path / "run",
+                 "training.num_epochz=3", check=False)
+    assert proc.returncode != 0 and "num_epochz" in proc.stderr
+    assert "Traceback" not in proc.stderr
