@@ -1,0 +1,184 @@
+"""Scripted pick-phase expert for the simulated cell: a ``PickAgent`` that reads the ``oracle_``
+leg keypoints and moves like the paper's teleoperators.
+
+``expert`` style: approach above the legs, descend to the hocks with the RIGHT jaw aligned on the
+right leg, close it, shift to align the LEFT jaw on the left leg, close it (staggered), hold.
+Seeded human-like variation per episode: speed, approach height and path bow, pauses, reaction
+delay, alignment tolerance, small target corrections. Failure styles for the realism figures
+(physics decides what becomes of them): ``naive`` (both jaws at once at a fixed height from the
+first view), ``too_low`` (grasp target below the ideal height), ``early_close`` (both jaws closed
+before reaching the legs), ``one_leg`` (only one jaw over a leg). Usage::
+
+    from diffusion_policy.control.scripted_expert import ScriptedExpert
+    agent = ScriptedExpert(style="expert", seed=4)      # act(obs) -> (1, 5) jaw bits 0/1
+    HybridController(cell).run_episode(agent, seed=4)
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..action import ACTION_DIM
+
+STYLES = ("expert", "naive", "too_low", "early_close", "one_leg")
+JAW_HALF_SPACING_M = 0.07  # jaw centres at TCP y +- this
+
+
+@dataclass
+class ExpertParams:
+    """One episode's operator: drawn from the seed."""
+
+    speed_mps: float
+    descend_speed_mps: float
+    approach_z_m: float
+    bow_m: float  # sideways bow of the approach path
+    pause_prob: float
+    reaction_steps: int  # steps between alignment and the valve command
+    align_tol_m: float
+    jitter_m: float  # size of the small corrections
+    grasp_dz_m: float  # above the hock centre
+
+
+class ScriptedExpert:
+    def __init__(self, style: str = "expert", seed: int | None = None, control_dt_s: float = 0.1,
+                 jaw_half_spacing_m: float = JAW_HALF_SPACING_M, too_low_m: float = 0.02,
+                 naive_height_m: float = 0.03):
+        if style not in STYLES:
+            raise ValueError(f"unknown scripted expert style {style!r}; use one of {', '.join(STYLES)}")
+        self.style = style
+        self.seed = seed
+        self.dt = float(control_dt_s)
+        self.jaw_half = float(jaw_half_spacing_m)
+        self.too_low_m = float(too_low_m)
+        self.naive_height_m = float(naive_height_m)
+        self._episode = 0
+        self.reset()
+
+    def reset(self) -> None:
+        # a fresh operator mood per episode, reproducible from (seed, episode count)
+        self.rng = np.random.default_rng(None if self.seed is None else [self.seed, self._episode])
+        self._episode += 1
+        r = self.rng
+        self.p = ExpertParams(
+            speed_mps=float(r.uniform(0.10, 0.18)), descend_speed_mps=float(r.uniform(0.05, 0.09)),
+            approach_z_m=float(r.uniform(0.09, 0.14)), bow_m=float(r.uniform(-0.04, 0.04)),
+            pause_prob=float(r.uniform(0.0, 0.06)), reaction_steps=int(r.integers(1, 4)),
+            align_tol_m=float(r.uniform(0.003, 0.006)), jitter_m=float(r.uniform(0.0, 0.0015)),
+            grasp_dz_m=float(r.uniform(0.0015, 0.004)))
+        self.phase = "approach"
+        self.target = None
+        self.jaws = np.zeros(2)
+        self.wait = 0
+        self.pause = 0
+        self.start = None
+        self.first_view = None
+        self.progress = 0.0
+
+    # ------------------------------------------------------------------------------------------
+    def act(self, obs: dict) -> np.ndarray:
+        eef = np.asarray(obs["robot_eef_pos"], dtype=np.float64).reshape(-1, 3)[-1]
+        left = np.asarray(obs["oracle_left_leg_pos"], dtype=np.float64).reshape(-1, 3)[-1]
+        right = np.asarray(obs["oracle_right_leg_pos"], dtype=np.float64).reshape(-1, 3)[-1]
+        if self.target is None:
+            self.target = eef.copy()
+            self.start = eef.copy()
+            self.first_view = (left.copy(), right.copy())
+        if self.style == "naive":  # the first view only, both jaws together, fixed height
+            left, right = self.first_view
+        grasp_z = max(left[2], right[2]) + self.p.grasp_dz_m
+        if self.style == "too_low":
+            grasp_z -= self.too_low_m
+        elif self.style == "naive":
+            grasp_z = self.naive_height_m
+        # where the TCP must be for the right jaw on the right leg / the left jaw on the left leg
+        right_aligned = np.array([right[0], right[1] + self.jaw_half, grasp_z])
+        left_aligned = np.array([left[0], left[1] - self.jaw_half, grasp_z])
+        both = 0.5 * (right_aligned + left_aligned)
+        if self.style == "one_leg":  # left jaw over the right leg: the other jaw closes on air
+            right_aligned = left_aligned = both = np.array([right[0], right[1] - self.jaw_half, grasp_z])
+        first = both if self.style in ("naive", "early_close", "one_leg") else right_aligned
+        above = np.array([first[0], first[1], self.p.approach_z_m])
+
+        if self.pause > 0:  # the operator hesitates: hold the target
+            self.pause -= 1
+            return self._out()
+        if self.phase in ("approach", "descend") and self.rng.random() < self.p.pause_prob:
+            self.pause = int(self.rng.integers(1, 4))
+            return self._out()
+
+        if self.phase == "approach":
+            self.progress = min(1.0, self.progress + self.p.speed_mps * self.dt /
+                                max(1e-6, np.linalg.norm(above - self.start)))
+            s = self.progress
+            goal = self.start + (above - self.start) * (3 * s * s - 2 * s ** 3)  # smooth start/stop
+            goal[1] += self.p.bow_m * np.sin(np.pi * s)  # hand paths bow a little
+            self._move_to(goal, 1.0)
+            if s >= 1.0 and np.linalg.norm(eef - above) < 0.01:
+                self.phase = "descend"
+        elif self.phase == "descend":
+            goal = first.copy()
+            if self.style == "early_close":
+                goal[2] = grasp_z
+                if eef[2] < self.p.approach_z_m - 0.3 * (self.p.approach_z_m - grasp_z):
+                    self.jaws[:] = 1.0  # impatient: both valves while still well above the legs
+                    self.phase = "hold"
+            self._move_to(goal + self._jitter(), self.p.descend_speed_mps / self.p.speed_mps)
+            if self.phase == "descend" and np.linalg.norm(eef - first) < self.p.align_tol_m + 0.002:
+                self.phase = "close_first"
+                self.wait = self.p.reaction_steps
+        elif self.phase == "close_first":
+            self._move_to(first, 1.0)
+            if self.wait > 0:
+                self.wait -= 1
+            else:
+                if self.style in ("naive", "one_leg"):
+                    self.jaws[:] = 1.0
+                    self.phase = "hold"
+                else:
+                    self.jaws[1] = 1.0  # right jaw first, as the paper's operators did
+                    self.phase = "shift"
+                    self.wait = self.p.reaction_steps + 1
+        elif self.phase == "shift":
+            if self.wait > 0:  # let the right valve vent before moving on
+                self.wait -= 1
+                self._move_to(self.target, 1.0)
+                if self.wait == 0:
+                    # the right leg is held now, so dragging it fully would drag the whole bird:
+                    # like the operators, split the left jaw's offset and let its fingers centre the leg
+                    err_y = left[1] - (eef[1] + self.jaw_half)
+                    self.shift_goal = self.target + np.array([0.0, np.clip(0.5 * err_y, -0.012, 0.012), 0.0])
+                    self.shift_steps = 0
+            else:
+                self.shift_steps += 1
+                self._move_to(self.shift_goal + self._jitter(), 0.3)
+                if np.linalg.norm(eef[:2] - self.shift_goal[:2]) < 0.003 or self.shift_steps > 12:
+                    self.phase = "close_second"
+                    self.wait = self.p.reaction_steps
+        elif self.phase == "close_second":
+            self._move_to(self.shift_goal, 0.3)
+            if self.wait > 0:
+                self.wait -= 1
+            else:
+                self.jaws[0] = 1.0
+                self.phase = "hold"
+        # "hold": keep the last target, jaws closed: the stable-grasp detector takes over
+        return self._out()
+
+    # ------------------------------------------------------------------------------------------
+    def _jitter(self) -> np.ndarray:
+        j = self.rng.normal(0.0, self.p.jitter_m, 3)
+        j[2] *= 0.3
+        return j
+
+    def _move_to(self, goal: np.ndarray, speed_scale: float):
+        step = self.p.speed_mps * speed_scale * self.dt
+        d = goal - self.target
+        n = float(np.linalg.norm(d))
+        self.target = goal.copy() if n <= step else self.target + d * (step / n)
+
+    def _out(self) -> np.ndarray:
+        a = np.zeros((1, ACTION_DIM))
+        a[0, :3] = self.target
+        a[0, 3:] = self.jaws
+        return a

@@ -1,0 +1,13 @@
+"""Simulated ChicGrasp cell (robosuite 1.5 / MuJoCo): models, task env and the Cell implementation.
+
+``make_sim_cell(cfg)`` is the entry point; see ``cell.py`` for the protocol semantics.
+"""
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")  # offscreen; must precede the first mujoco import
+
+from .carcass import CarcassSpec, list_exemplars, load_exemplar  # noqa: E402
+from .cell import CAMERA_KEYS, ChicGraspSimCell, SimCellConfig, make_sim_cell  # noqa: E402
+
+__all__ = ["CAMERA_KEYS", "CarcassSpec", "ChicGraspSimCell", "SimCellConfig", "list_exemplars",
+           "load_exemplar", "make_sim_cell"]

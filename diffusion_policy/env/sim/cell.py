@@ -1,0 +1,579 @@
+"""``ChicGraspSimCell``: the simulated ChicGrasp cell behind the ``Cell`` protocol.
+
+Usage (what scripts and Hydra task configs call)::
+
+    from diffusion_policy.env.sim import make_sim_cell
+    cell = make_sim_cell({"exemplar": "chi_1", "cameras": ["eye_in_hand_rgb"], "image_hw": [96, 96]})
+    obs = cell.reset(seed=3)                 # dict of (n_obs_steps, ...) arrays
+    t0 = cell.now()
+    cell.exec_actions(actions, t0 + cell.control_dt_s * np.arange(1, len(actions) + 1))
+    cell.info()                              # success, failure_reason, max_lift_m, slip_m, ...
+    frame = cell.render_frame("frontview", (240, 320))   # any camera, for videos
+
+Action semantics of ``exec_actions(actions (N, 5), timestamps (N,))``: action ``i`` becomes the
+target at cell time ``timestamps[i]`` and is held for one control period. The cell steps its
+physics to each timestamp: a target stamped more than half a period in the past is dropped (a
+stale action, counted in ``info()["n_stale_actions"]``); one stamped in the future is preceded by
+periods holding the previous target. Positions are clamped to the workspace box and rate limit
+(``WorkspaceBox``), jaw values binarized at 0.5 (``bit`` form: pass 0/1). The tool orientation is
+held top-down. Images are rendered once per control step, only for the requested cameras.
+
+The cell never decides when to grasp or rehang: it only executes targets and keeps score of what
+physically happened (clamps, lift, slip, drop, hang) for ``info()``.
+"""
+from __future__ import annotations
+
+import collections
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from typing import Any, Sequence
+
+import mujoco
+import numpy as np
+
+from ...action import ActionSpaceConfig, RehangConfig, WorkspaceBox, binarize_jaws
+from ..base import FAILURE_REASONS, RGB_KEYS
+from .carcass import CarcassEpisode, CarcassSpec, LEG_SIDES, leg_geometry, load_exemplar, sample_episode
+from .dual_jaw_gripper import EYE_IN_HAND_CAMERA, JAW_SIDES
+from .mjcf import quat_to_mat_wxyz, yaw_quat_wxyz
+from .task_env import (SHACKLE_PLATE_DROP_M, TABLE_TOP_Z_M, CellGeometry, ChicGraspEnv)
+
+CAMERA_KEYS = {"eye_in_hand_rgb": "gripper0_right_" + EYE_IN_HAND_CAMERA,
+               "left_rgb": "left_cam", "right_rgb": "right_cam"}
+ORACLE_KEYS = ("oracle_left_leg_pos", "oracle_right_leg_pos", "oracle_carcass_pos", "oracle_carcass_quat")
+
+
+@dataclass
+class SimCellConfig:
+    """Everything a simulated cell is built from (plain values: Hydra/YAML friendly)."""
+
+    exemplar: str = "chi_1"  # name in config/carcass/ or a YAML path
+    carcass_dir: str | None = None
+    carcass_overrides: dict = field(default_factory=dict)  # CarcassSpec fields
+    cameras: Sequence[str] = RGB_KEYS  # subset of eye_in_hand_rgb, left_rgb, right_rgb
+    image_hw: Sequence[int] = (96, 96)
+    n_obs_steps: int = 2
+    control_hz: float = 10.0
+    include_oracle: bool = True
+    clamp_force_n: float = 30.0  # per finger, valve open
+    jaw_spacing_m: float = 0.14
+    osc_kp: float = 300.0
+    workspace_low_m: Sequence[float] = (0.3, -0.6, 0.005)
+    workspace_high_m: Sequence[float] = (1.0, 0.6, 0.9)
+    max_step_m: float = 0.05  # per control step
+    shackle_pos_m: Sequence[float] = (0.35, -0.45, 0.75)  # TCP with the legs in the slots
+    shackle_mouth_dir_x: float = 1.0  # slots open towards +x (the table) or -x
+    carcass_nominal_xy_m: Sequence[float] = (0.85, 0.0)
+    render_shadows: bool = True
+    lift_success_m: float = 0.05
+    slip_tolerance_m: float = 0.015  # hock displacement in the jaw allowed during the lift
+    settle_s: float = 0.4  # carcass settling after reset, before t = 0
+    contact_force_n: float = 0.5  # pad-leg normal force that counts as touching
+    lost_distance_m: float = 0.04  # hock this far from its jaw centre = leg lost from the jaw
+
+    @classmethod
+    def from_dict(cls, cfg: "dict | SimCellConfig | None") -> "SimCellConfig":
+        if cfg is None:
+            return cls()
+        if isinstance(cfg, SimCellConfig):
+            return cfg
+        cfg = dict(cfg)
+        valid = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(cfg) - valid)
+        if unknown:
+            raise ValueError(f"sim cell config: unknown key(s) {', '.join(unknown)}; valid keys: "
+                             f"{', '.join(sorted(valid))}")
+        out = cls(**cfg)
+        out.cameras = tuple(out.cameras)
+        bad = [c for c in out.cameras if c not in CAMERA_KEYS]
+        if bad:
+            raise ValueError(f"sim cell config key 'cameras': unknown camera(s) {', '.join(map(repr, bad))}; "
+                             f"valid: {', '.join(CAMERA_KEYS)}")
+        if len(tuple(out.image_hw)) != 2 or min(out.image_hw) < 8:
+            raise ValueError(f"sim cell config key 'image_hw' must be [height, width] >= 8, got {out.image_hw}")
+        if out.n_obs_steps < 1:
+            raise ValueError("sim cell config key 'n_obs_steps' must be >= 1")
+        if not 1.0 <= out.control_hz <= 100.0:
+            raise ValueError(f"sim cell config key 'control_hz' must be in [1, 100], got {out.control_hz}")
+        return out
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in d.items()}
+
+    def rehang_config(self) -> RehangConfig:
+        """The 7-waypoint rehang for this cell's shackle: slots open towards the table (+x), so the
+        legs go in horizontally along -x at hook height."""
+        return RehangConfig(shackle_pos_m=tuple(self.shackle_pos_m), transfer_z_m=float(self.shackle_pos_m[2]),
+                            approach_offset_m=(0.12 * self.shackle_mouth_dir_x, 0.0, 0.0), hook_clearance_m=0.0,
+                            lift_m=0.12, withdraw_up_m=0.08, max_speed_mps=0.2, max_accel_mps2=0.25,
+                            release_dwell_s=0.8)
+
+    def action_space(self) -> ActionSpaceConfig:
+        return ActionSpaceConfig(tuple(self.workspace_low_m), tuple(self.workspace_high_m), self.max_step_m,
+                                 self.rehang_config())
+
+
+def make_sim_cell(cfg: "dict | SimCellConfig | None" = None, **overrides) -> "ChicGraspSimCell":
+    """Build a cell from a plain dict (Hydra ``task.env``), a ``SimCellConfig`` or keywords."""
+    if overrides:
+        base = SimCellConfig.from_dict(cfg).to_dict()
+        base.update(overrides)
+        cfg = base
+    return ChicGraspSimCell(SimCellConfig.from_dict(cfg))
+
+
+class _Renderer:
+    """One ``mujoco.Renderer`` per image size, reused; reflections and skybox off."""
+
+    def __init__(self, model, shadows: bool):
+        self.model = model
+        self.shadows = shadows
+        self._by_hw: dict[tuple[int, int], mujoco.Renderer] = {}
+        self.option = mujoco.MjvOption()
+        self.option.geomgroup[:] = 0
+        self.option.geomgroup[1] = 1  # visible primitives (as robosuite's default camera path)
+        self.option.sitegroup[:] = 0
+
+    def _get(self, hw):
+        hw = (int(hw[0]), int(hw[1]))
+        r = self._by_hw.get(hw)
+        if r is None:
+            self.model.vis.global_.offwidth = max(self.model.vis.global_.offwidth, hw[1])
+            self.model.vis.global_.offheight = max(self.model.vis.global_.offheight, hw[0])
+            r = mujoco.Renderer(self.model, hw[0], hw[1])
+            r.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
+            r.scene.flags[mujoco.mjtRndFlag.mjRND_SKYBOX] = 0
+            r.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = int(self.shadows)
+            self._by_hw[hw] = r
+        return r
+
+    def render(self, data, camera: str, hw) -> np.ndarray:
+        r = self._get(hw)
+        r.update_scene(data, camera=camera, scene_option=self.option)
+        return r.render()  # (H, W, 3) uint8, upright
+
+    def close(self):
+        for r in self._by_hw.values():
+            r.close()
+        self._by_hw.clear()
+
+
+class _GraspScore:
+    """What physically happened in one episode; turned into success / one failure reason."""
+
+    def __init__(self):
+        self.unstable = False
+        self.unstable_detail = ""
+        self.max_legs_clamped = 0
+        self.clamp_time_s = None  # first time both legs were clamped
+        self.liftoff = None  # legs clamped (set) when the hocks first rose 10 mm
+        self.max_lift_m = 0.0
+        self.lift_reached = False
+        self.slip_m = 0.0  # max hock displacement in the jaw frame before the 50 mm lift
+        self.slipped = False
+        self.lost_after_lift = False
+        self.lost_time_s = None
+        self.released = False
+        self.release_time_s = None
+        self.hung = False
+        self.hang_detail = {}
+        self.ref_in_jaw: dict[str, np.ndarray] = {}
+        self.hock_rest_z: dict[str, float] = {}
+
+
+class ChicGraspSimCell:
+    """The simulated cell (see the module docstring for the protocol semantics)."""
+
+    def __init__(self, cfg: SimCellConfig):
+        self.cfg = cfg
+        self.control_dt_s = 1.0 / cfg.control_hz
+        self.rehang_config = cfg.rehang_config()
+        self.box: WorkspaceBox = cfg.action_space().box()
+        self._env: ChicGraspEnv | None = None
+        self._renderer: _Renderer | None = None
+        self._build(cfg.exemplar)
+        self._rng = np.random.default_rng()
+        self._history: collections.deque = collections.deque(maxlen=cfg.n_obs_steps)
+        self._t = 0.0
+        self._episode: CarcassEpisode | None = None
+        self._seed = None
+
+    # ------------------------------------------------------------------ construction
+    def _build(self, exemplar: str):
+        cfg = self.cfg
+        self.spec: CarcassSpec = load_exemplar(exemplar, cfg.carcass_dir, cfg.carcass_overrides)
+        self.exemplar = self.spec.name
+        geom = CellGeometry(carcass_nominal_xy_m=tuple(cfg.carcass_nominal_xy_m),
+                            shackle_pos_m=tuple(cfg.shackle_pos_m), shackle_mouth_dir_x=cfg.shackle_mouth_dir_x)
+        if self._env is not None:
+            self.close()
+        self._env = env = ChicGraspEnv(self.spec, geom, control_freq=cfg.control_hz, osc_kp=cfg.osc_kp)
+        self.model = env.sim.model._model
+        self.data = env.sim.data._data
+        self._renderer = _Renderer(self.model, cfg.render_shadows)
+        m = self.model
+        name = lambda t, n: mujoco.mj_name2id(m, t, n)  # noqa: E731
+        OBJ = mujoco.mjtObj
+        self._base = env.base_pos_world
+        self._rotvec = env.tool_down_rotvec()
+        self._grip_site = env.robots[0].eef_site_id["right"]
+        self._arm_qpos_idx = np.array(env.robots[0]._ref_joint_pos_indexes)
+        self._carcass_body = name(OBJ.mjOBJ_BODY, "carcass")
+        self._carcass_qadr = m.jnt_qposadr[name(OBJ.mjOBJ_JOINT, "carcass_root")]
+        self._carcass_dadr = m.jnt_dofadr[name(OBJ.mjOBJ_JOINT, "carcass_root")]
+        self._carcass_bodies = [b for b in range(m.nbody) if self._root_of(b) == self._carcass_body]
+        self._nominal_mass = m.body_mass[self._carcass_bodies].copy()
+        self._nominal_inertia = m.body_inertia[self._carcass_bodies].copy()
+        self._grasp_site = {s: name(OBJ.mjOBJ_SITE, f"carcass_{s}_grasp") for s in LEG_SIDES}
+        self._slot_site = {s: name(OBJ.mjOBJ_SITE, f"shackle_{s}_slot") for s in LEG_SIDES}
+        self._jaw_site = {j: name(OBJ.mjOBJ_SITE, f"gripper0_right_{j}_jaw_centre") for j in JAW_SIDES}
+        self._splay = {s: name(OBJ.mjOBJ_JOINT, f"carcass_{s}_hip_splay") for s in LEG_SIDES}
+        self._leg_geoms = {s: {name(OBJ.mjOBJ_GEOM, f"carcass_{s}_{p}") for p in ("thigh", "drumstick", "shank", "hock")}
+                           for s in LEG_SIDES}
+        self._carcass_geoms = {g for g in range(m.ngeom) if m.geom_bodyid[g] in self._carcass_bodies}
+        self._finger_geoms = {}
+        self._pad_geoms = []
+        for j in JAW_SIDES:
+            for f in ("outer", "inner"):
+                body = name(OBJ.mjOBJ_BODY, f"gripper0_right_{j}_{f}_pad")
+                fb = name(OBJ.mjOBJ_BODY, f"gripper0_right_{j}_{f}_finger")
+                gs = {g for g in range(m.ngeom) if m.geom_bodyid[g] in (body, fb)}
+                self._finger_geoms[(j, f)] = gs
+                self._pad_geoms += [g for g in gs if m.geom_bodyid[g] == body]
+        self._gripper_geoms = {g for g in range(m.ngeom)
+                               if mujoco.mj_id2name(m, OBJ.mjOBJ_BODY, m.geom_bodyid[g]).startswith("gripper0_")}
+        self._table_geom = name(OBJ.mjOBJ_GEOM, "table_top")
+        self._floor_geom = name(OBJ.mjOBJ_GEOM, "floor")
+        self._shackle_geoms = {g for g in range(m.ngeom)
+                               if mujoco.mj_id2name(m, OBJ.mjOBJ_BODY, m.geom_bodyid[g]) == "shackle"}
+        self._jaw_act = [name(OBJ.mjOBJ_ACTUATOR, f"gripper0_right_{j}_jaw_valve") for j in JAW_SIDES]
+        self._jaw_body = {j: name(OBJ.mjOBJ_BODY, f"gripper0_right_{j}_outer_finger") for j in JAW_SIDES}
+        self._nominal_jaw_y = {j: [m.body_pos[name(OBJ.mjOBJ_BODY, f"gripper0_right_{j}_{f}_finger")].copy()
+                                   for f in ("outer", "inner")] for j in JAW_SIDES}
+        self._apply_gripper_params()
+        self._home_pos = self._eef_pos_base()
+
+    def _root_of(self, b: int) -> int:
+        m = self.model
+        while m.body_parentid[b] != 0 and b != self._carcass_body:
+            b = m.body_parentid[b]
+        return b
+
+    def _apply_gripper_params(self):
+        m, cfg = self.model, self.cfg
+        for a in self._jaw_act:
+            m.actuator_gear[a, 0] = cfg.clamp_force_n
+        # jaw spacing: move both finger bodies of each jaw (nominal build: 140 mm)
+        delta = (cfg.jaw_spacing_m - 0.14) / 2
+        for j, sgn in (("left", 1.0), ("right", -1.0)):
+            for f, p0 in zip(("outer", "inner"), self._nominal_jaw_y[j]):
+                b = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, f"gripper0_right_{j}_{f}_finger")
+                m.body_pos[b] = p0 + np.array([0.0, sgn * delta, 0.0])
+
+    # ------------------------------------------------------------------ Cell protocol
+    def now(self) -> float:
+        return self._t
+
+    def reset(self, seed: int | None = None, **options: Any) -> dict[str, np.ndarray]:
+        """New episode. Options: ``exemplar`` (rebuilds if different), ``carcass`` (pin any
+        per-episode variable, e.g. ``{"pad_friction": 0.1}``), ``clamp_force_n``."""
+        unknown = sorted(set(options) - {"exemplar", "carcass", "clamp_force_n"})
+        if unknown:
+            raise ValueError(f"sim cell reset: unknown option(s) {', '.join(unknown)}; valid: exemplar, carcass, "
+                             "clamp_force_n")
+        ex = options.get("exemplar")
+        if ex is not None and ex != self.exemplar:
+            self._build(ex)
+        if "clamp_force_n" in options:
+            self.cfg = dataclasses.replace(self.cfg, clamp_force_n=float(options["clamp_force_n"]))
+        self._seed = seed
+        self._rng = np.random.default_rng(seed)
+        env = self._env
+        env.reset()
+        self._apply_gripper_params()
+        self._episode = ep = sample_episode(self.spec, self._rng, options.get("carcass"))
+        self._place_carcass(ep)
+        self._target = np.concatenate([self._home_pos, [0.0, 0.0]])
+        self._score = _GraspScore()
+        self._n_stale = 0
+        self._n_steps = 0
+        self._applied_log: list[tuple[float, float, float]] = []
+        self.box.report = type(self.box.report)()
+        for _ in range(max(1, int(round(self.cfg.settle_s / self.control_dt_s)))):
+            self._step_physics(self._target)
+        self._t = 0.0
+        for s in LEG_SIDES:
+            self._score.hock_rest_z[s] = float(self.data.site_xpos[self._grasp_site[s]][2])
+        self._history.clear()
+        self._record_frame()
+        return self.get_obs()
+
+    def get_obs(self) -> dict[str, np.ndarray]:
+        frames = list(self._history)
+        while len(frames) < self.cfg.n_obs_steps:
+            frames.insert(0, frames[0])
+        return {k: np.stack([f[k] for f in frames]) for k in frames[-1]}
+
+    def exec_actions(self, actions: np.ndarray, timestamps: np.ndarray) -> None:
+        actions = np.asarray(actions, dtype=np.float64).reshape(-1, 5)
+        timestamps = np.asarray(timestamps, dtype=np.float64).reshape(-1)
+        if len(actions) != len(timestamps):
+            raise ValueError(f"exec_actions got {len(actions)} actions but {len(timestamps)} timestamps")
+        half = 0.5 * self.control_dt_s
+        for a, t in zip(actions, timestamps):
+            if t < self._t + half - self.control_dt_s:  # its period is already over
+                self._n_stale += 1
+                continue
+            while self._t + self.control_dt_s < t - half + 1e-9:  # hold the previous target
+                self._control_step(self._target)
+            self._control_step(self.box.clamp_action(a, self._target[:3]))
+
+    def wait_until(self, t_s: float) -> None:
+        while self._t < t_s - 1e-9:
+            self._control_step(self._target)
+
+    def info(self) -> dict[str, Any]:
+        s = self._score
+        reason = self._failure_reason()
+        return dict(
+            success=reason is None, failure_reason=reason, exemplar=self.exemplar, seed=self._seed,
+            max_legs_clamped=s.max_legs_clamped, legs_clamped_at_liftoff=sorted(s.liftoff or []),
+            max_lift_m=s.max_lift_m, slip_m=s.slip_m, released=s.released, hung=s.hung, hang=s.hang_detail,
+            unstable_detail=s.unstable_detail, sim_time_s=self._t, n_control_steps=self._n_steps,
+            n_stale_actions=self._n_stale, workspace_clamps=self.box.report.as_dict(),
+            carcass_episode=self._episode.to_dict() if self._episode else None,
+            pad_friction_x_force_n=(self._episode.pad_friction * self.cfg.clamp_force_n) if self._episode else None,
+        )
+
+    # ------------------------------------------------------------------ extras
+    def render_frame(self, camera: str, hw: Sequence[int] | None = None) -> np.ndarray:
+        """An image of any camera (obs key or MuJoCo camera name, e.g. ``frontview``) for videos."""
+        cam = CAMERA_KEYS.get(camera, camera)
+        if mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_CAMERA, cam) < 0:
+            names = [mujoco.mj_id2name(self.model, mujoco.mjtObj.mjOBJ_CAMERA, i) for i in range(self.model.ncam)]
+            raise ValueError(f"unknown camera {camera!r}; valid: {', '.join(list(CAMERA_KEYS) + names)}")
+        return self._renderer.render(self.data, cam, hw or self.cfg.image_hw)
+
+    def close(self):
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+        if self._env is not None:
+            self._env.close()
+            self._env = None
+
+    @property
+    def jaw_timeline(self) -> np.ndarray:
+        """(N, 3) [t, applied g_L, applied g_R] of this episode, one row per control step."""
+        return np.asarray(self._applied_log, dtype=np.float64).reshape(-1, 3)
+
+    @property
+    def carcass_episode(self) -> CarcassEpisode | None:
+        return self._episode
+
+    # ------------------------------------------------------------------ internals
+    def _eef_pos_base(self) -> np.ndarray:
+        return self.data.site_xpos[self._grip_site] - self._base
+
+    def _place_carcass(self, ep: CarcassEpisode):
+        m, d, spec = self.model, self.data, self.spec
+        scale = ep.mass_scale
+        m.body_mass[self._carcass_bodies] = self._nominal_mass * scale
+        m.body_inertia[self._carcass_bodies] = self._nominal_inertia * scale
+        for g in self._pad_geoms:
+            m.geom_friction[g, 0] = ep.pad_friction
+        # leg spread: rotate each hip's splay rest angle so the hock spacing changes by leg_spread_m
+        for s, sgn in (("left", -1.0), ("right", 1.0)):
+            g = leg_geometry(spec, s)
+            L = float(np.linalg.norm((g["hock"] - g["hip"])[:2]))
+            ang = sgn * math.asin(np.clip(ep.leg_spread_m / 2 / L, -0.5, 0.5))
+            j = self._splay[s]
+            d.qpos[m.jnt_qposadr[j]] = ang
+            m.qpos_spring[m.jnt_qposadr[j]] = ang
+        cx, cy = self.cfg.carcass_nominal_xy_m
+        pos = np.array([cx + ep.offset_xy_m[0], cy + ep.offset_xy_m[1], 0.002]) + self._base
+        q = self._carcass_qadr
+        d.qpos[q:q + 3] = pos
+        d.qpos[q + 3:q + 7] = yaw_quat_wxyz(ep.yaw_rad)
+        d.qvel[self._carcass_dadr:self._carcass_dadr + 6] = 0.0
+        mujoco.mj_forward(m, d)
+
+    def _env_action(self, target: np.ndarray) -> np.ndarray:
+        return np.concatenate([target[:3], self._rotvec, target[3:5]])
+
+    def _step_physics(self, target: np.ndarray):
+        self._env.step(self._env_action(target))
+
+    def _control_step(self, target: np.ndarray):
+        if self._score.unstable:  # frozen: nothing sensible to simulate any more
+            self._t += self.control_dt_s
+            self._record_frame()
+            return
+        self._target = np.asarray(target, dtype=np.float64).copy()
+        try:
+            self._step_physics(self._target)
+        except Exception as e:  # MuJoCo/robosuite blow-ups surface as exceptions or NaNs
+            self._mark_unstable(f"{type(e).__name__}: {e}")
+        self._t += self.control_dt_s
+        self._n_steps += 1
+        self._check_stability()
+        if not self._score.unstable:
+            self._update_score()
+        self._record_frame()
+
+    def _mark_unstable(self, why: str):
+        if not self._score.unstable:
+            self._score.unstable = True
+            self._score.unstable_detail = why
+
+    def _check_stability(self):
+        d = self.data
+        if not (np.all(np.isfinite(d.qpos)) and np.all(np.isfinite(d.qvel))):
+            self._mark_unstable("non-finite state")
+        elif np.max(np.abs(d.qvel)) > 200.0:
+            self._mark_unstable(f"joint speed {np.max(np.abs(d.qvel)):.0f} (explosion)")
+        elif np.linalg.norm(d.qpos[self._carcass_qadr:self._carcass_qadr + 3] - self._base) > 3.0:
+            self._mark_unstable("carcass left the cell")
+
+    def _applied_jaws(self) -> np.ndarray:
+        """Valve state after the pneumatic lag (what the Arduino would report): 1 = closed."""
+        act = self.data.act[self.model.actuator_actadr[self._jaw_act]]
+        return (act > 0.0).astype(np.float32)
+
+    def _contacts(self):
+        """{(jaw, finger): set of legs touched}, carcass-gripper touching, carcass support contacts."""
+        m, d = self.model, self.data
+        touch = {k: set() for k in self._finger_geoms}
+        gripper_touch = False
+        on_table = on_floor = on_shackle = False
+        f6 = np.zeros(6)
+        for i in range(d.ncon):
+            c = d.contact[i]
+            g1, g2 = c.geom1, c.geom2
+            if g1 in self._carcass_geoms:
+                cg, other = g1, g2
+            elif g2 in self._carcass_geoms:
+                cg, other = g2, g1
+            else:
+                continue
+            if other in self._carcass_geoms:
+                continue
+            mujoco.mj_contactForce(m, d, i, f6)
+            if f6[0] < self.cfg.contact_force_n:
+                continue
+            if other in self._gripper_geoms:
+                gripper_touch = True
+                for k, gs in self._finger_geoms.items():
+                    if other in gs:
+                        for s in LEG_SIDES:
+                            if cg in self._leg_geoms[s]:
+                                touch[k].add(s)
+            elif other == self._table_geom:
+                on_table = True
+            elif other == self._floor_geom:
+                on_floor = True
+            elif other in self._shackle_geoms:
+                on_shackle = True
+        return touch, gripper_touch, on_table, on_floor, on_shackle
+
+    def _update_score(self):
+        s, d = self._score, self.data
+        applied = self._applied_jaws()
+        self._applied_log.append((self._t, float(applied[0]), float(applied[1])))
+        commanded = self._target[3:5] > 0.5
+        touch, gripper_touch, on_table, on_floor, on_shackle = self._contacts()
+        clamped = {}  # leg -> jaw holding it between both fingers
+        for ji, j in enumerate(JAW_SIDES):
+            if not commanded[ji]:
+                continue
+            for leg in touch[(j, "outer")] & touch[(j, "inner")]:
+                clamped[leg] = j
+        n = len(clamped)
+        s.max_legs_clamped = max(s.max_legs_clamped, n)
+        hock = {leg: d.site_xpos[self._grasp_site[leg]].copy() for leg in LEG_SIDES}
+        if n == 2 and s.clamp_time_s is None:
+            s.clamp_time_s = self._t
+        # slip: hock position in its jaw frame, relative to where it was when clamped
+        R = d.site_xmat[self._grip_site].reshape(3, 3)
+        for leg, j in clamped.items():
+            rel = R.T @ (hock[leg] - d.site_xpos[self._jaw_site[j]])
+            ref = s.ref_in_jaw.setdefault(leg, rel)
+            if not s.lift_reached:
+                s.slip_m = max(s.slip_m, float(np.linalg.norm(rel - ref)))
+        for leg in list(s.ref_in_jaw):
+            if leg not in clamped and not s.lift_reached:
+                s.ref_in_jaw.pop(leg)
+        lift = min(hock[leg][2] - s.hock_rest_z[leg] for leg in LEG_SIDES)
+        if s.liftoff is None and lift > 0.01 and not s.released:
+            s.liftoff = set(clamped)
+        if n >= 1 and not s.released:
+            held = [hock[leg][2] - s.hock_rest_z[leg] for leg in clamped]
+            s.max_lift_m = max(s.max_lift_m, float(min(held)) if n == 2 else s.max_lift_m)
+        if n == 2 and lift >= self.cfg.lift_success_m and not s.lift_reached and not s.released:
+            s.lift_reached = True
+            s.slipped = s.slip_m > self.cfg.slip_tolerance_m
+        if s.lift_reached and not s.released:
+            if not commanded.all():
+                s.released = True
+                s.release_time_s = self._t
+            elif not s.lost_after_lift:
+                # a leg is lost once its hock has left its jaw (contact flicker is not a drop)
+                for leg, j in (("left", "left"), ("right", "right")):
+                    if np.linalg.norm(hock[leg] - d.site_xpos[self._jaw_site[j]]) > self.cfg.lost_distance_m:
+                        s.lost_after_lift = True
+                        s.lost_time_s = self._t
+        if s.released:
+            s.hung, s.hang_detail = self._hang_state(gripper_touch, on_table, on_floor, on_shackle)
+
+    def _hang_state(self, gripper_touch, on_table, on_floor, on_shackle):
+        d = self.data
+        detail = {}
+        ok = on_shackle and not gripper_touch and not on_table and not on_floor
+        for leg in LEG_SIDES:
+            off = d.site_xpos[self._grasp_site[leg]] - d.site_xpos[self._slot_site[leg]]
+            detail[f"{leg}_hock_from_slot_m"] = [float(v) for v in off]
+            # hock resting on its slot: within the slot's opening and just above the plate
+            ok &= bool(np.linalg.norm(off[:2]) < 0.03 and -0.01 < off[2] < 0.04)
+        v = np.linalg.norm(d.qvel[self._carcass_dadr:self._carcass_dadr + 3])
+        detail["carcass_speed_mps"] = float(v)  # a bird still swinging on the shackle is hung
+        detail["on_shackle"], detail["gripper_touch"] = bool(on_shackle), bool(gripper_touch)
+        return bool(ok), detail
+
+    def _failure_reason(self) -> str | None:
+        s = self._score
+        if s.unstable:
+            r = "unstable_physics"
+        elif s.max_legs_clamped == 0:
+            r = "missed_leg"
+        elif s.max_legs_clamped == 1 or (s.liftoff is not None and len(s.liftoff) == 1):
+            r = "one_leg_only"
+        elif not s.lift_reached:
+            r = "slip_during_lift"
+        elif s.slipped:
+            r = "slip_during_lift"
+        elif s.lost_after_lift:
+            r = "dropped_in_transfer"
+        elif not s.hung:
+            r = "not_hung"
+        else:
+            r = None
+        assert r is None or r in FAILURE_REASONS
+        return r
+
+    def _record_frame(self):
+        d, cfg = self.data, self.cfg
+        frame = {}
+        for key in cfg.cameras:
+            frame[key] = self._renderer.render(d, CAMERA_KEYS[key], cfg.image_hw)
+        frame["robot_joint_pos"] = d.qpos[self._arm_qpos_idx].astype(np.float32)
+        frame["robot_eef_pos"] = self._eef_pos_base().astype(np.float32)
+        frame["jaw_state"] = self._applied_jaws()
+        if cfg.include_oracle:
+            frame["oracle_left_leg_pos"] = (d.site_xpos[self._grasp_site["left"]] - self._base).astype(np.float32)
+            frame["oracle_right_leg_pos"] = (d.site_xpos[self._grasp_site["right"]] - self._base).astype(np.float32)
+            frame["oracle_carcass_pos"] = (d.xpos[self._carcass_body] - self._base).astype(np.float32)
+            frame["oracle_carcass_quat"] = d.xquat[self._carcass_body].astype(np.float32)
+        frame["timestamp"] = np.float64(self._t)
+        self._history.append(frame)

@@ -1,0 +1,235 @@
+"""The ChicGrasp robosuite environment: UR10e + dual-jaw gripper on a pedestal, a red table with
+one articulated carcass, an overhead shackle and the two side cameras.
+
+``ChicGraspEnv`` is a plain robosuite ``ManipulationEnv`` (so robosuite's own camera-observation
+path can be measured against the cell's renderer); the 5-D action semantics, success and failure
+bookkeeping live in ``cell.py``. The robot base frame is the world frame shifted up to the table
+top: base z = 0 is the table surface.
+"""
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+
+import numpy as np
+from robosuite.environments.manipulation.manipulation_env import ManipulationEnv
+from robosuite.models.arenas import Arena
+from robosuite.models.tasks import ManipulationTask
+
+from . import dual_jaw_gripper as _gripper  # noqa: F401  (registers the gripper with robosuite)
+from . import ur10e as _ur10e  # noqa: F401  (registers the robot with robosuite)
+from .carcass import CarcassSpec, carcass_mjcf
+from .dual_jaw_gripper import JAW_SPACING_M
+from .mjcf import fmt, look_at_quat, write_temp_xml
+from .ur10e import TOOL_DOWN_R
+
+TABLE_TOP_Z_M = 0.80  # world height of the table top = robot base height
+ROBOT_NAME = "ChicGraspUR10e"
+GRIPPER_NAME = "DualJawPneumaticGripper"
+SIDE_CAMERAS = ("left_cam", "right_cam")
+SHACKLE_SLOT_HALF_WIDTH_M = 0.012  # between the shank (9 mm) and the hock (14 mm) radius
+SHACKLE_PLATE_DROP_M = 0.035  # slot plate below the TCP hook position
+
+
+@dataclass
+class CellGeometry:
+    """Where things stand, robot base frame (metres)."""
+
+    carcass_nominal_xy_m: tuple = (0.85, 0.0)  # carcass frame origin (torso centre on the table)
+    carcass_nominal_yaw_deg: float = 0.0  # 0: legs point at the robot (-x)
+    table_centre_xy_m: tuple = (0.75, 0.0)
+    table_half_size_m: tuple = (0.45, 0.5)
+    shackle_pos_m: tuple = (0.35, -0.45, 0.75)  # TCP position with the legs in the slots
+    shackle_mouth_dir_x: float = 1.0  # +1: slots open towards +x (the table), -1: towards the robot
+    left_camera_pos_m: tuple = (0.62, 0.72, 0.55)
+    right_camera_pos_m: tuple = (0.62, -0.72, 0.55)
+    camera_target_m: tuple = (0.68, 0.0, 0.02)
+    side_camera_fovy_deg: float = 45.0
+
+
+def osc_pose_absolute_config(kp: float = 300.0) -> dict:
+    """robosuite composite controller config: OSC_POSE, absolute targets in the base frame.
+
+    A custom robot's default controller is ignored by robosuite, so the cell always passes this.
+    Orientation is commanded constant (tool down): OSC_POSITION lets the tool tilt ~10 deg under a
+    2.5 kg bird, OSC_POSE holds it within 2 deg.
+    """
+    return {
+        "type": "BASIC",
+        "body_parts": {  # already flattened (robosuite's loader turns "arms": {"right"} into "right")
+                "right": {
+                    "type": "OSC_POSE",
+                    "input_max": 10.0, "input_min": -10.0,  # absolute input: only the workspace box limits
+                    "output_max": [0.05, 0.05, 0.05, 0.5, 0.5, 0.5],
+                    "output_min": [-0.05, -0.05, -0.05, -0.5, -0.5, -0.5],
+                    "kp": kp, "damping_ratio": 1.0, "impedance_mode": "fixed",
+                    "kp_limits": [0, 1000], "damping_ratio_limits": [0, 10],
+                    "position_limits": None, "orientation_limits": None,
+                    "uncouple_pos_ori": True, "input_type": "absolute", "input_ref_frame": "base",
+                    "interpolation": None, "ramp_ratio": 0.2,
+                    "gripper": {"type": "GRIP", "use_action_scaling": False},
+                }
+        },
+    }
+
+
+def _shackle_xml(geom: CellGeometry) -> str:
+    s = np.asarray(geom.shackle_pos_m, dtype=np.float64)
+    # slots must lie along the jaw axis (base y, fixed tool orientation): the mouth faces +x or -x
+    mouth = 1.0 if geom.shackle_mouth_dir_x >= 0 else -1.0
+    yaw = 0.0 if mouth < 0 else np.pi  # shackle frame x points into the slots (away from the mouth)
+    plate_z = s[2] - SHACKLE_PLATE_DROP_M
+    w = SHACKLE_SLOT_HALF_WIDTH_M
+    prongs = []
+    for side, y_world in (("left", JAW_SPACING_M / 2), ("right", -JAW_SPACING_M / 2)):
+        y0 = y_world * np.cos(yaw)  # frame y is world -y when the shackle is turned round
+        for k, sgn in enumerate((1.0, -1.0)):
+            yc = y0 + sgn * (w + 0.008)
+            prongs.append(f'<geom name="shackle_{side}_prong{k}" type="box" size="0.035 0.008 0.004" '
+                          f'pos="{fmt([-0.01, yc, 0])}" rgba="0.75 0.75 0.8 1" group="1" friction="0.6 0.005 0.0001"/>')
+            # flared mouth guides a swinging leg into the slot
+            ang = sgn * np.deg2rad(35)
+            prongs.append(f'<geom name="shackle_{side}_flare{k}" type="box" size="0.02 0.004 0.004" '
+                          f'pos="{fmt([-0.06, yc + sgn * 0.006, 0])}" quat="{fmt([np.cos(ang / 2), 0, 0, np.sin(ang / 2)])}" '
+                          f'rgba="0.75 0.75 0.8 1" group="1"/>')
+        prongs.append(f'<geom name="shackle_{side}_back" type="box" size="0.006 {fmt(w + 0.016)} 0.004" '
+                      f'pos="{fmt([0.031, y0, 0])}" rgba="0.75 0.75 0.8 1" group="1"/>')
+        prongs.append(f'<geom name="shackle_{side}_tie" type="box" size="0.012 0.006 0.004" '
+                      f'pos="{fmt([0.04, y0, 0])}" rgba="0.75 0.75 0.8 1" group="1"/>')
+        prongs.append(f'<site name="shackle_{side}_slot" pos="{fmt([0.0, y0, 0])}" size="0.004" group="3"/>')
+    return f"""
+    <body name="shackle" pos="{fmt([s[0], s[1], plate_z + TABLE_TOP_Z_M])}" quat="{fmt([np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)])}">
+      {''.join(prongs)}
+      <geom name="shackle_left_rod" type="cylinder" size="0.006 0.15" pos="{fmt([0.04, JAW_SPACING_M / 2, 0.15])}"
+            rgba="0.6 0.6 0.65 1" group="1"/>
+      <geom name="shackle_right_rod" type="cylinder" size="0.006 0.15" pos="{fmt([0.04, -JAW_SPACING_M / 2, 0.15])}"
+            rgba="0.6 0.6 0.65 1" group="1"/>
+      <geom name="shackle_bar" type="box" size="0.008 {fmt(JAW_SPACING_M / 2 + 0.04)} 0.008" pos="0.04 0 0.3"
+            rgba="0.6 0.6 0.65 1" group="1"/>
+      <geom name="shackle_hanger" type="cylinder" size="0.006 0.4" pos="0.04 0 0.7" rgba="0.5 0.5 0.55 1"
+            group="1" contype="0" conaffinity="0"/>
+    </body>"""
+
+
+def arena_xml(spec: CarcassSpec, geom: CellGeometry) -> str:
+    z0 = TABLE_TOP_Z_M
+    tx, ty = geom.table_centre_xy_m
+    hx, hy = geom.table_half_size_m
+    legs = "".join(
+        f'<geom name="table_leg{i}" type="cylinder" size="0.025 {fmt(z0 / 2 - 0.02)}" '
+        f'pos="{fmt([tx + sx * (hx - 0.05), ty + sy * (hy - 0.05), z0 / 2 - 0.02])}" rgba="0.3 0.3 0.3 1" '
+        f'group="1" contype="0" conaffinity="0"/>'
+        for i, (sx, sy) in enumerate([(1, 1), (1, -1), (-1, 1), (-1, -1)]))
+    cams = []
+    for name, pos in zip(SIDE_CAMERAS, (geom.left_camera_pos_m, geom.right_camera_pos_m)):
+        wpos = np.asarray(pos) + [0, 0, z0]
+        q = look_at_quat(wpos, np.asarray(geom.camera_target_m) + [0, 0, z0])
+        cams.append(f'<camera name="{name}" mode="fixed" pos="{fmt(wpos)}" quat="{fmt(q)}" '
+                    f'fovy="{geom.side_camera_fovy_deg}"/>')
+    cx, cy = geom.carcass_nominal_xy_m
+    carcass = carcass_mjcf(spec).replace('<body name="carcass" pos="0 0 0">',
+                                         f'<body name="carcass" pos="{fmt([cx, cy, z0 + 0.002])}">', 1)
+    return f"""<mujoco model="chicgrasp_arena">
+  <asset>
+    <texture builtin="gradient" height="128" rgb1=".9 .9 1." rgb2=".2 .3 .4" type="skybox" width="128"/>
+    <texture name="floor_tex" type="2d" builtin="checker" rgb1="0.55 0.55 0.55" rgb2="0.45 0.45 0.45"
+             width="256" height="256"/>
+    <material name="floor_mat" texture="floor_tex" texrepeat="6 6" reflectance="0.2"/>
+    <material name="table_mat" rgba="0.78 0.12 0.12 1" reflectance="0.05" specular="0.2"/>
+  </asset>
+  <worldbody>
+    <geom name="floor" type="plane" size="4 4 0.125" material="floor_mat" group="1" condim="3"/>
+    <light name="key" pos="0.7 0.4 2.6" dir="0 -0.1 -1" directional="false" diffuse="0.75 0.75 0.75"
+           specular="0.2 0.2 0.2" castshadow="true"/>
+    <light name="fill" pos="-0.5 -0.8 2.2" dir="0.4 0.4 -1" directional="true" diffuse="0.35 0.35 0.35"
+           specular="0 0 0" castshadow="false"/>
+    <geom name="pedestal" type="cylinder" size="0.12 {fmt(z0 / 2)}" pos="0 0 {fmt(z0 / 2)}"
+          rgba="0.25 0.25 0.28 1" group="1"/>
+    <body name="table" pos="{fmt([tx, ty, z0 - 0.02])}">
+      <geom name="table_top" type="box" size="{fmt([hx, hy, 0.02])}" material="table_mat" group="1"
+            friction="0.5 0.005 0.0001" priority="0"/>
+    </body>
+    {legs}
+    {''.join(cams)}
+    <camera name="frontview" mode="fixed" pos="{fmt([2.0, 0, z0 + 0.9])}"
+            quat="{fmt(look_at_quat([2.0, 0, z0 + 0.9], [0.5, -0.15, z0 + 0.25]))}" fovy="50"/>
+    {_shackle_xml(geom)}
+    {carcass}
+  </worldbody>
+</mujoco>
+"""
+
+
+class ChicGraspArena(Arena):
+    def __init__(self, spec: CarcassSpec, geom: CellGeometry):
+        path = write_temp_xml(arena_xml(spec, geom), "chicgrasp_arena_")
+        try:
+            super().__init__(path)
+        finally:
+            os.unlink(path)
+
+
+class ChicGraspEnv(ManipulationEnv):
+    """robosuite environment of the cell; actions are robosuite's 8-D
+    ``[x, y, z, rx, ry, rz, g_L, g_R]`` (absolute base-frame pose, jaw bits)."""
+
+    def __init__(self, carcass: CarcassSpec, geometry: CellGeometry | None = None, control_freq: float = 10.0,
+                 osc_kp: float = 300.0, use_camera_obs: bool = False, camera_names=None,
+                 camera_heights: int = 96, camera_widths: int = 96, has_offscreen_renderer: bool | None = None,
+                 seed: int | None = None):
+        self.carcass_spec = carcass
+        self.geometry = geometry or CellGeometry()
+        if has_offscreen_renderer is None:
+            has_offscreen_renderer = use_camera_obs
+        super().__init__(
+            robots=ROBOT_NAME,
+            controller_configs=osc_pose_absolute_config(osc_kp),
+            gripper_types=GRIPPER_NAME,
+            base_types="default",
+            initialization_noise=None,
+            use_camera_obs=use_camera_obs,
+            has_renderer=False,
+            has_offscreen_renderer=has_offscreen_renderer,
+            render_camera=None,
+            control_freq=control_freq,
+            lite_physics=True,
+            horizon=10 ** 9,
+            ignore_done=True,
+            hard_reset=False,
+            camera_names=list(camera_names) if camera_names else ["frontview"],
+            camera_heights=camera_heights,
+            camera_widths=camera_widths,
+            seed=seed,
+        )
+
+    # robosuite hooks -------------------------------------------------------------------------
+    def _load_model(self):
+        super()._load_model()
+        self.robots[0].robot_model.set_base_xpos([0.0, 0.0, TABLE_TOP_Z_M])
+        arena = ChicGraspArena(self.carcass_spec, self.geometry)
+        arena.set_origin([0, 0, 0])
+        self.model = ManipulationTask(mujoco_arena=arena,
+                                      mujoco_robots=[r.robot_model for r in self.robots],
+                                      mujoco_objects=[])
+        # robosuite derives inertia from group-0 geoms only; ours are visible group-1 primitives that
+        # carry their own masses, so count both groups.
+        self.model.root.find("compiler").set("inertiagrouprange", "0 1")
+
+    def _setup_references(self):
+        super()._setup_references()
+
+    def reward(self, action=None):
+        return 0.0
+
+    def _check_success(self):
+        return False  # success is the cell's three-condition check (cell.py)
+
+    # helpers -------------------------------------------------------------------------------
+    @property
+    def base_pos_world(self) -> np.ndarray:
+        return np.array([0.0, 0.0, TABLE_TOP_Z_M])
+
+    @staticmethod
+    def tool_down_rotvec() -> np.ndarray:
+        from scipy.spatial.transform import Rotation
+        return Rotation.from_matrix(TOOL_DOWN_R).as_rotvec()

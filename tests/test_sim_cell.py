@@ -1,0 +1,154 @@
+"""The simulated ChicGrasp cell: models, protocol shapes, physics outcomes, determinism, config errors."""
+import json
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import mujoco
+import numpy as np
+import pytest
+
+from diffusion_policy.action import RehangConfig
+from diffusion_policy.control.hybrid import EpisodeResult, HybridController
+from diffusion_policy.control.scripted_expert import ScriptedExpert
+from diffusion_policy.env.base import FAILURE_REASONS, Cell, LOWDIM_KEYS
+from diffusion_policy.env.sim import list_exemplars, load_exemplar, make_sim_cell
+from diffusion_policy.env.sim.carcass import carcass_mjcf
+from diffusion_policy.env.sim.dual_jaw_gripper import DualJawPneumaticGripper, dual_jaw_gripper_mjcf
+from diffusion_policy.env.sim.ur10e import forward_kinematics, ur10e_mjcf
+
+
+@pytest.fixture(scope="module")
+def cell():
+    c = make_sim_cell({"exemplar": "chi_1", "cameras": ["eye_in_hand_rgb", "left_rgb", "right_rgb"],
+                       "image_hw": [64, 64], "n_obs_steps": 2})
+    yield c
+    c.close()
+
+
+def test_models_compile_and_arm_matches_dh():
+    for xml in (ur10e_mjcf(), dual_jaw_gripper_mjcf()):
+        mujoco.MjModel.from_xml_string(xml)
+    for name in ("chi_1", "chi_2", "chi_3"):
+        spec = load_exemplar(name)
+        m = mujoco.MjModel.from_xml_string(f"<mujoco><worldbody>{carcass_mjcf(spec)}</worldbody></mujoco>")
+        assert 1.5 <= m.body_mass.sum() <= 2.5, name  # the issue's 1.5-2.5 kg birds
+    m = mujoco.MjModel.from_xml_string(ur10e_mjcf())
+    d = mujoco.MjData(m)
+    rng = np.random.default_rng(0)
+    flange = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "right_hand")
+    for _ in range(5):
+        q = rng.uniform(-3, 3, 6)
+        d.qpos[:6] = q
+        mujoco.mj_forward(m, d)
+        T = forward_kinematics(q)
+        np.testing.assert_allclose(d.xpos[flange], T[:3, 3], atol=1e-6)
+        np.testing.assert_allclose(d.xmat[flange].reshape(3, 3), T[:3, :3], atol=1e-6)
+    assert abs(m.body_mass.sum() - 33.1) < 0.5  # published UR10e link masses (+ base)
+
+
+def test_gripper_binarizes_each_jaw():
+    g = DualJawPneumaticGripper()
+    np.testing.assert_array_equal(g.format_action([1.0, 0.0]), [1.0, -1.0])
+    np.testing.assert_array_equal(g.format_action([0.2, 0.9]), [-1.0, 1.0])
+
+
+def test_reset_and_step_shapes_dtypes(cell):
+    assert isinstance(cell, Cell)
+    obs = cell.reset(seed=1)
+    for k in ("eye_in_hand_rgb", "left_rgb", "right_rgb"):
+        assert obs[k].shape == (2, 64, 64, 3) and obs[k].dtype == np.uint8
+        assert obs[k][-1].std() > 5  # a real picture, not a blank buffer
+    for k, dim in LOWDIM_KEYS.items():
+        assert obs[k].shape == (2, dim) and obs[k].dtype == np.float32
+    for k in ("oracle_left_leg_pos", "oracle_right_leg_pos", "oracle_carcass_pos"):
+        assert obs[k].shape == (2, 3)
+    assert obs["timestamp"].shape == (2,) and obs["timestamp"][-1] == 0.0
+    # left leg is the +y one, both lie on the table about 140 mm apart
+    spacing = obs["oracle_left_leg_pos"][-1][1] - obs["oracle_right_leg_pos"][-1][1]
+    assert 0.11 < spacing < 0.17
+    start = obs["robot_eef_pos"][-1].astype(float)
+    target = start + [0.0, 0.03, -0.05]
+    acts = np.tile(np.concatenate([target, [0, 1]]), (10, 1))
+    cell.exec_actions(acts, cell.now() + cell.control_dt_s * np.arange(1, 11))
+    obs = cell.get_obs()
+    assert obs["timestamp"][-1] == pytest.approx(1.0)
+    np.testing.assert_allclose(obs["robot_eef_pos"][-1], target, atol=0.005)
+    np.testing.assert_array_equal(obs["jaw_state"][-1], [0, 1])  # right closed, left open
+
+
+def test_exec_actions_drops_stale_and_waits_for_future(cell):
+    cell.reset(seed=2)
+    p = cell.get_obs()["robot_eef_pos"][-1].astype(float)
+    a = np.concatenate([p, [0, 0]])
+    cell.exec_actions(np.stack([a, a]), np.array([-1.0, 0.1]))  # the first is long past
+    assert cell.info()["n_stale_actions"] == 1 and cell.now() == pytest.approx(0.1)
+    cell.exec_actions(a[None], np.array([0.5]))  # future: hold until then
+    assert cell.now() == pytest.approx(0.5)
+
+
+def test_scripted_episode_succeeds():
+    cell = make_sim_cell({"exemplar": "chi_1", "cameras": []})
+    r = HybridController(cell).run_episode(ScriptedExpert("expert", seed=0), seed=0)
+    assert r.success, r.info
+    assert r.failure_reason is None and r.stable_grasp
+    assert r.info["max_lift_m"] >= 0.05 and r.info["hung"]
+    # staggered jaws: the right jaw closed first
+    cj = np.array(r.commanded_jaws)
+    t_right = cj[np.argmax(cj[:, 2] > 0.5), 0]
+    t_left = cj[np.argmax(cj[:, 1] > 0.5), 0]
+    assert t_right < t_left
+    json.dumps(r.to_dict())
+    cell.close()
+
+
+def test_slip_scenario_fails():
+    cell = make_sim_cell({"exemplar": "chi_1", "cameras": []})
+    r = HybridController(cell).run_episode(ScriptedExpert("expert", seed=0), seed=0,
+                                           reset_options={"carcass": {"pad_friction": 0.08}})
+    assert not r.success
+    assert r.failure_reason in ("slip_during_lift", "dropped_in_transfer")
+    assert r.info["pad_friction_x_force_n"] < 5
+    cell.close()
+
+
+def test_same_seed_same_episode():
+    cell = make_sim_cell({"exemplar": "chi_2", "cameras": ["left_rgb"], "image_hw": [32, 32]})
+    ctrl = HybridController(cell, max_pick_time_s=3.0, settle_s=0.2)
+    frames = []
+    runs = [ctrl.run_episode(ScriptedExpert("expert", seed=5), seed=5,
+                             on_step=lambda o, a: frames.append(o["left_rgb"][-1].copy())) for _ in range(2)]
+    a, b = (r.to_dict() for r in runs)
+    for k in ("wall_time_s",):
+        a.pop(k), b.pop(k)
+    assert a == b
+    n = len(frames) // 2
+    np.testing.assert_array_equal(np.stack(frames[:n]), np.stack(frames[n:]))
+    other = ctrl.run_episode(ScriptedExpert("expert", seed=6), seed=6)
+    assert other.info["carcass_episode"] != runs[0].info["carcass_episode"]
+    cell.close()
+
+
+def test_bad_config_is_one_clear_error():
+    with pytest.raises(ValueError, match=r"unknown carcass exemplar 'chi_9'.*chi_1, chi_2, chi_3"):
+        make_sim_cell({"exemplar": "chi_9"})
+    with pytest.raises(ValueError, match=r"'cameras'.*'top_rgb'.*valid: eye_in_hand_rgb, left_rgb, right_rgb"):
+        make_sim_cell({"cameras": ["top_rgb"]})
+    with pytest.raises(ValueError, match=r"unknown key\(s\) camera_names"):
+        make_sim_cell({"camera_names": ["left_rgb"]})
+
+
+def test_exemplars_differ_and_heldout_exists():
+    names = list_exemplars()
+    assert {"chi_1", "chi_2", "chi_3"} <= set(names) and any(n.startswith("heldout") for n in names)
+    specs = [load_exemplar(n) for n in ("chi_1", "chi_2", "chi_3")]
+    for attr in ("mass_kg", "leg_spacing_m", "torso_half_size_m", "pad_friction_range"):
+        assert len({str(getattr(s, attr)) for s in specs}) > 1, attr
+
+
+def test_failure_reasons_are_protocol_reasons():
+    cell = make_sim_cell({"exemplar": "chi_1", "cameras": []})
+    cell.reset(seed=0)
+    assert cell.info()["failure_reason"] in FAILURE_REASONS
+    assert isinstance(cell.rehang_config, RehangConfig)
+    cell.close()
