@@ -170,16 +170,28 @@ def test_board_reset_is_flagged(fake, jaws):
     assert _wait(lambda: jaws.state().jaws == (0, 0) and jaws.state().mode == "BOOT")
 
 
-def test_state_never_waits_on_the_port(fake, jaws):
-    fake.drop_replies(100, "OK")
-    worst = 0.0
-    done = threading.Event()
-    threading.Thread(target=lambda: (jaws.set(1, 0), done.set()), daemon=True).start()
-    while not done.is_set():
-        t0 = time.perf_counter()
+def test_a_stuck_port_never_blocks_state_or_set(fake, jaws):
+    ser = jaws._serial
+    real_write = ser.write
+    in_write = threading.Event()
+
+    def stuck_write(data):  # a USB write that hangs for half a second
+        in_write.set()
+        time.sleep(0.5)
+        return real_write(data)
+
+    ser.write = stuck_write
+    try:
+        assert jaws.set(1, 0, wait=False)
+        assert in_write.wait(1.0)
+        t0 = time.monotonic()
         jaws.state()
-        worst = max(worst, time.perf_counter() - t0)
-    assert worst < jaws.ack_timeout_s, worst  # far below any port wait (GIL switches aside)
+        assert time.monotonic() - t0 < 0.2  # not the 0.5 s the I/O thread is stuck for
+        t0 = time.monotonic()
+        jaws.set(0, 1)  # waits for an ack that cannot come yet: bounded
+        assert time.monotonic() - t0 < jaws.command_timeout_s + 0.15
+    finally:
+        ser.write = real_write
 
 
 def test_fake_board_as_a_subprocess(tmp_path):
@@ -386,7 +398,8 @@ def test_scripted_teleop_replays_steps_and_toggles(tmp_path):
     from diffusion_policy.env.real.spacemouse import ScriptedTeleop, TeleopError
 
     now = [0.0]
-    script = [(0.0, [0.1, 0, 0], [0, 0]), (0.5, [0, 0, -0.05], [1, 0]), (0.6, [0, 0, -0.05], [1, 0]),
+    script = [(0.0, [0.1, 0, 0], [0, 0]), (0.5, [0, 0, -0.05], [1, 0]),
+              (0.6, [0, 0, -0.05], [1, 0]),
               (0.7, [0, 0, 0], [0, 0]), (1.0, [0, 0, 0], [0, 1])]
     teleop = ScriptedTeleop(script, clock=lambda: now[0]).start()
     c = teleop.get()

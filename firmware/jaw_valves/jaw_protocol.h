@@ -2,13 +2,13 @@
 //
 // Everything the board decides lives here, free of Arduino headers, so the host compiler unit-tests
 // exactly the logic the sketch runs; the Python fake (diffusion_policy/env/real/fake_arduino.py) is
-// a line-by-line port checked against this file. Never allocates, never blocks, never reads a clock:
-// the caller passes the time in milliseconds (Arduino millis(), wraps after 49.7 days).
+// a line-by-line port checked against this file. Never allocates, never blocks, never reads a
+// clock: the caller passes the time in milliseconds (Arduino millis(), wraps after 49.7 days).
 //
 // Protocol (version 1), one ASCII line per message, '\n' terminated ('\r' ignored):
 //   host -> board             board -> host
 //   V                         JAWS fw=<x.y.z> proto=1 safe=<HOLD|OPEN|CLOSE> wd_ms=<n>
-//   J <l> <r> <seq>           OK <l> <r> <seq>            l, r in {0, 1} (1 = valve energised = jaw closed)
+//   J <l> <r> <seq>           OK <l> <r> <seq>     l, r in {0, 1}: 1 = valve energised = closed
 //   H <seq>                   HB <seq> <l> <r> <mode> <trips>
 //   S                         ST <l> <r> <mode> <trips> <uptime_ms>
 //   (at boot)                 JAWS ... (the banner, best effort)

@@ -13,7 +13,7 @@ const uint8_t PIN_STATUS_LED = LED_BUILTIN;
 const bool VALVE_ACTIVE_HIGH = true;  // false for active-low relay modules
 const jaw::SafeState SAFE_STATE = jaw::SafeState::Hold;  // or jaw::SafeState::Open / ::Close
 const uint32_t WATCHDOG_MS = 500;    // host silence that trips the watchdog
-const unsigned long SERIAL_BAUD = 115200;  // never 1200: that rate resets the R4 into its bootloader
+const unsigned long SERIAL_BAUD = 115200;  // never 1200: that rate resets the R4 to its bootloader
 
 static jaw::Protocol protocol(jaw::Config{SAFE_STATE, WATCHDOG_MS});
 static char reply[jaw::kReplyCap];

@@ -84,6 +84,15 @@ class JawDevice(Protocol):
 
     def set(self, left: int, right: int, wait: bool = True) -> bool: ...
 
+    def _wake_io(self) -> None:
+        """Cut the I/O thread's read wait short so a new command goes out at once."""
+        ser = self._serial
+        if ser is not None and hasattr(ser, "cancel_read"):
+            try:
+                ser.cancel_read()
+            except (OSError, ValueError):
+                pass  # closing under us: the thread notices on its next read
+
     def state(self) -> JawState: ...
 
     def clear_faults(self) -> None: ...
@@ -222,6 +231,7 @@ class SerialJaws:
                 self._request_id += 1
                 rid = self._request_id
                 self._request = (rid, *jaws)
+                self._wake_io()
             self._cv.notify_all()
             if not wait:
                 return True
@@ -233,6 +243,15 @@ class SerialJaws:
             if len(self._done) > 256:  # results of set(wait=False) nobody asked for
                 self._done = {k: v for k, v in self._done.items() if k > rid - 64}
             return self._done.pop(rid)
+
+    def _wake_io(self) -> None:
+        """Cut the I/O thread's read wait short so a new command goes out at once."""
+        ser = self._serial
+        if ser is not None and hasattr(ser, "cancel_read"):
+            try:
+                ser.cancel_read()
+            except (OSError, ValueError):
+                pass  # closing under us: the thread notices on its next read
 
     def state(self) -> JawState:
         with self._cv:

@@ -43,8 +43,8 @@ class TeleopCommand:
 
 @runtime_checkable
 class TeleopDevice(Protocol):
-    """``start()``/``stop()`` (context manager too), ``get() -> TeleopCommand`` (latest, never blocks),
-    ``reset(jaws)`` (set the toggled jaw targets, e.g. open at the start of an episode)."""
+    """``start()``/``stop()`` (context manager too), ``get() -> TeleopCommand`` (the latest, never
+    blocks), ``reset(jaws)`` (set the toggled jaw targets, e.g. open at the start of an episode)."""
 
     def start(self) -> "TeleopDevice": ...
 
@@ -82,7 +82,7 @@ class TeleopMapping:
 
 
 class JawToggler:
-    """Rising edge of button ``button_for_jaw[i]`` toggles jaw ``i``; holding a button does nothing."""
+    """The rising edge of button ``button_for_jaw[i]`` toggles jaw ``i``; holding does nothing."""
 
     def __init__(self, button_for_jaw: Sequence[int] = (0, 1), jaws: tuple[int, int] = (0, 0)):
         self.button_for_jaw = tuple(int(b) for b in button_for_jaw)
@@ -112,7 +112,7 @@ class SpaceMouseTeleop:
         mapping: deadzone, speed and axes (see ``TeleopMapping``).
         button_for_jaw: button indices toggling the left and right jaw (SpaceMouse Compact and
             Wireless: 0 = left button, 1 = right button).
-        device_name: a pyspacemouse device name (e.g. ``"SpaceMouseCompact"``); ``None`` = first found.
+        device_name: a pyspacemouse device name (``"SpaceMouseCompact"``); ``None``: the first.
         path: open by ``/dev/hidraw*`` path instead.
         device: an already opened ``pyspacemouse.SpaceMouseDevice`` (tests build one over a fake
             HID object); the other open arguments are then ignored.
@@ -211,13 +211,14 @@ class ScriptedTeleop:
     """Replays ``(t_s, v_xyz_mps, buttons)`` steps (times from ``start()``) for tests and demos.
 
     Each step holds until the next. The last step marks the end: from its time on the velocity is
-    zero and ``done`` is True (its buttons still count). Buttons go through the same rising-edge toggler as the SpaceMouse, step by step, so a press
+    zero and ``done`` is True (its buttons still count). Buttons go through the same rising-edge
+    toggler as the SpaceMouse, step by step, so a press
     lasting one step is never missed however rarely ``get()`` is called.
     """
 
     def __init__(self, script: Sequence[tuple[float, Sequence[float], Sequence[int]]],
-                 button_for_jaw: Sequence[int] = (0, 1), clock: Callable[[], float] = time.monotonic,
-                 source: str = "script"):
+                 button_for_jaw: Sequence[int] = (0, 1),
+                 clock: Callable[[], float] = time.monotonic, source: str = "script"):
         self.steps = [self._check_step(i, s, source) for i, s in enumerate(script)]
         if not self.steps:
             raise TeleopError(f"{source}: the teleop script has no steps")

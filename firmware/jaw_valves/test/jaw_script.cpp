@@ -2,8 +2,8 @@
 // check that the Python fake firmware answers byte-for-byte the same.
 // Usage: jaw_script <HOLD|OPEN|CLOSE> <watchdog_ms> < script
 // Script lines: "<t_ms> [<hex bytes>]": tick at t_ms, then feed the bytes at t_ms.
-// Output lines: "<t_ms> <line>" for the banner (t=0) and each reply, "<t_ms> = <l> <r> <mode>" after
-// each script line (the valve outputs).
+// Output lines: "<t_ms> <line>" for the banner (t=0) and each reply, then "<t_ms> = <l> <r> <mode>"
+// after each script line (the valve outputs).
 #include "../jaw_protocol.h"
 
 #include <cstdio>
@@ -53,7 +53,8 @@ int main(int argc, char** argv) {
       const char c = static_cast<char>(std::strtoul(hex.substr(i, 2).c_str(), nullptr, 16));
       print_replies(now, out, p.on_byte(c, now, out, sizeof(out)));
     }
-    std::printf("%lu = %d %d %s\n", t, p.left() ? 1 : 0, p.right() ? 1 : 0, jaw::mode_name(p.mode()));
+    std::printf("%lu = %d %d %s\n", t, p.left() ? 1 : 0, p.right() ? 1 : 0,
+                jaw::mode_name(p.mode()));
   }
   return 0;
 }
