@@ -100,11 +100,13 @@ def run(cfg: DictConfig) -> int:
         target = cell.get_obs(1)["robot_eef_pos"][-1].astype(np.float64)
         dt = cell.control_dt_s
         pacer = Pacer(dt, spin_s=0.0)
-        quit_ = False
+        quit_, pending = False, []
         while not quit_:
-            for ev in keys_src.poll():
+            events, pending = pending + keys_src.poll(), []
+            for i, ev in enumerate(events):
                 if ev.command is Command.QUIT:
                     quit_ = True
+                    break
                 elif ev.command is Command.START and not rec.active:
                     status.say(f"episode {rb.n_episodes}: homing ...")
                     obs = cell.reset(seed=rb.n_episodes, exemplar=None)
@@ -112,6 +114,8 @@ def run(cfg: DictConfig) -> int:
                     teleop.reset((0, 0))
                     rec.begin()
                     status.say(f"episode {rb.n_episodes}: recording (s to stop and save)")
+                    pending = events[i + 1:]  # keys typed meanwhile: after the first step
+                    break
                 elif ev.command is Command.STOP_SAVE and rec.active:
                     saved_here += _save(rb, rec, cfg, cell, status)
                 elif ev.command is Command.DELETE_REQUEST:

@@ -401,3 +401,225 @@ def test_protective_stop_is_flagged_and_recovered_on_request(sim_cell):
                      10.0)
     sim_cell.reset(seed=8)
     assert not sim_cell.info()["flagged"]
+
+
+# ------------------------------------------------------------------------------------------------
+# demo_real.py / eval_real.py end to end on simulated hardware
+# ------------------------------------------------------------------------------------------------
+
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+ENV = {**os.environ, "WANDB_MODE": "disabled", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
+       "PYTHONPATH": str(REPO), "MUJOCO_GL": "egl"}
+SIM_ARGS = ["robot=sim", "cell.cameras=[{key: eye_in_hand_rgb}]", "cell.obs_hw=[64,64]"]
+# move +y/-z, close both jaws (button rising edges), move back
+TELEOP = [[0.0, [0, 0, 0], [0, 0]], [0.3, [0.0, 0.05, -0.03], [0, 0]],
+          [1.8, [0, 0, 0], [1, 1]], [2.0, [0, 0, 0], [0, 0]], [2.5, [0.0, -0.05, 0.0], [0, 0]],
+          [60.0, [0, 0, 0], [0, 0]]]
+
+
+def _children_of(pid: int) -> list[int]:
+    """Descendant pids of ``pid`` (from /proc)."""
+    kids, out = {}, []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                ppid = int((d / "stat").read_text().rsplit(")", 1)[1].split()[1])
+            except (OSError, IndexError, ValueError):
+                continue
+            kids.setdefault(ppid, []).append(int(d.name))
+    todo = [pid]
+    while todo:
+        for c in kids.get(todo.pop(), []):
+            out.append(c)
+            todo.append(c)
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        st = (Path("/proc") / str(pid) / "stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return st != "Z"
+
+
+def _demo_cmd(tmp_path, keys, store):
+    (tmp_path / "teleop.json").write_text(json.dumps(TELEOP))
+    (tmp_path / "keys.json").write_text(json.dumps(keys))
+    return [sys.executable, "demo_real.py", *SIM_ARGS, f"output={store}", "operator=tester",
+            "exemplar=chi_2", "teleop.device=script", f"teleop.script={tmp_path / 'teleop.json'}",
+            "keyboard.kind=script", f"keyboard.script={tmp_path / 'keys.json'}",
+            f"hydra.run.dir={tmp_path / 'demo_run'}"]
+
+
+@pytest.fixture(scope="module")
+def demo_store(tmp_path_factory):
+    """demo_real.py robot=sim: three episodes recorded, the last deleted (Backspace, y)."""
+    tmp = tmp_path_factory.mktemp("demo")
+    store = tmp / "demos.zarr"
+    keys = [[0.3, "c"], [2.8, "s"], [3.0, "c"], [5.0, "s"], [5.2, "c"], [6.0, "s"],
+            [6.3, "\x7f"], [6.5, "y"], [6.8, "q"]]
+    proc = subprocess.run(_demo_cmd(tmp, keys, store), cwd=REPO, env=ENV, capture_output=True,
+                          text=True, timeout=240)
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    return store, proc.stderr
+
+
+def test_demo_real_on_sim_records_two_episodes_in_the_dataset_layout(demo_store):
+    from diffusion_policy.common.replay_buffer import ReplayBuffer
+
+    store, log = demo_store
+    assert "deleted the last episode" in log
+    rb = ReplayBuffer.create_from_path(store, mode="r")
+    assert rb.n_episodes == 2
+    assert set(rb.keys()) == {"action", "eye_in_hand_rgb", "robot_joint_pos", "robot_eef_pos",
+                              "jaw_state", "timestamp"}
+    assert rb["eye_in_hand_rgb"].dtype == np.uint8 and rb["eye_in_hand_rgb"].shape[1:] == (64, 64, 3)
+    assert rb["action"].dtype == np.float32 and rb["action"].shape[1:] == (5,)
+    assert rb["timestamp"].dtype == np.float64 and rb["robot_joint_pos"].shape[1:] == (6,)
+    ep = rb.get_episode(0)
+    dt = np.diff(ep["timestamp"])
+    assert np.median(dt) == pytest.approx(0.1, abs=0.03)  # control frequency
+    assert set(np.unique(ep["action"][:, 3:])) <= {0.0, 1.0}
+    assert ep["action"][-1, 3:].tolist() == [1.0, 1.0]  # the operator closed both jaws
+    assert ep["action"][:, 1].max() - ep["action"][0, 1] > 0.03  # moved +y as commanded
+    assert ep["robot_eef_pos"][:, 1].max() - ep["robot_eef_pos"][0, 1] > 0.02  # and the arm did
+    meta = rb.episode_meta(0)
+    assert meta["operator"] == "tester" and meta["exemplar"] == "chi_2" and meta["robot"] == "sim"
+    assert "date" in meta and meta["n_steps"] == len(ep["action"])
+
+
+def test_demo_real_episodes_load_in_the_training_dataset(demo_store):
+    from diffusion_policy.dataset.replay_dataset import ReplayDataset
+
+    shape_meta = {"obs": {"eye_in_hand_rgb": {"shape": [3, 64, 64], "type": "rgb"},
+                          "robot_joint_pos": {"shape": [6], "type": "low_dim"},
+                          "jaw_state": {"shape": [2], "type": "low_dim"}},
+                  "action": {"shape": [5]}}
+    ds = ReplayDataset(str(demo_store[0]), shape_meta, horizon=8, n_obs_steps=2, n_action_steps=4)
+    item = ds[0]
+    assert item["obs"]["eye_in_hand_rgb"].shape == (2, 3, 64, 64)
+    assert item["action"].shape == (8, 5)
+
+
+def test_sigterm_stops_every_process_and_keeps_saved_episodes(tmp_path):
+    from diffusion_policy.common.replay_buffer import ReplayBuffer
+
+    store = tmp_path / "demos.zarr"
+    keys = [[0.3, "c"], [2.0, "s"], [2.3, "c"]]  # the second episode is still recording
+    proc = subprocess.Popen(_demo_cmd(tmp_path, keys, store), cwd=REPO, env=ENV,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        lines = []
+        for line in proc.stderr:
+            lines.append(line)
+            if "episode 1: recording" in line:
+                break
+        time.sleep(1.0)
+        children = _children_of(proc.pid)
+        assert len(children) >= 3  # controller, camera, sim hardware (+ resource tracker)
+        proc.send_signal(signal.SIGTERM)
+        _, rest = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, "".join(lines) + rest
+    assert "interrupted" in rest
+    assert _wait_for(lambda: not any(_alive(c) for c in children), 10.0), "orphaned processes"
+    rb = ReplayBuffer.create_from_path(store, mode="r")
+    assert rb.n_episodes == 1 and len(rb.get_episode(0)["action"]) > 5
+
+
+def test_sigkill_of_the_script_leaves_no_device_process_behind(tmp_path):
+    store = tmp_path / "demos.zarr"
+    proc = subprocess.Popen(_demo_cmd(tmp_path, [[0.3, "c"]], store), cwd=REPO, env=ENV,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        for line in proc.stderr:
+            if "episode 0: recording" in line:
+                break
+        children = _children_of(proc.pid)
+        assert len(children) >= 3
+        proc.kill()
+        proc.wait(30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert _wait_for(lambda: not any(_alive(c) for c in children), 15.0), "orphaned processes"
+
+
+@pytest.mark.parametrize("script", ["demo_real.py", "eval_real.py"])
+def test_scripts_have_help(script):
+    proc = subprocess.run([sys.executable, script, "--help"], cwd=REPO, env=ENV,
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0 and "robot" in proc.stdout
+
+
+def test_eval_real_on_sim_runs_one_labelled_trial_from_a_trained_checkpoint(demo_store, tmp_path):
+    """train.py on the demo_real store (unchanged), then eval_real.py robot=sim for one trial."""
+    run = tmp_path / "train"
+    train = subprocess.run(
+        [sys.executable, "train.py", "--config-name=train_diffusion_unet_image",
+         "task=chicken_real_image", f"task.dataset_path={demo_store[0]}", f"hydra.run.dir={run}",
+         "~task.shape_meta.obs.left_rgb", "~task.shape_meta.obs.right_rgb",
+         "task.image_shape=[3,64,64]", "policy.crop_shape=[16,16]", "policy.down_dims=[16,32]",
+         "policy.diffusion_step_embed_dim=16", "policy.num_inference_steps=4",
+         "dataloader.batch_size=16", "val_dataloader.batch_size=16", "dataloader.num_workers=0",
+         "val_dataloader.num_workers=0", "task.dataset.val_ratio=0.0",
+         "training.lr_warmup_steps=2", "training.checkpoint_every=1", "training.progress=false",
+         "training.rollout_every=0", "training.num_epochs=1"],
+        cwd=REPO, env=ENV, capture_output=True, text=True, timeout=300)
+    assert train.returncode == 0, train.stderr[-4000:]
+    ckpt = run / "checkpoints" / "latest.ckpt"
+    (tmp_path / "keys.json").write_text(json.dumps([[0.2, "c"], [0.5, "3"]]))  # one_leg_only
+    out = tmp_path / "eval"
+    proc = subprocess.run(
+        [sys.executable, "eval_real.py", *SIM_ARGS, f"checkpoint={ckpt}", "n_trials=1",
+         "max_pick_time_s=2.0", "settle_s=0.3", "keyboard.kind=script",
+         f"keyboard.script={tmp_path / 'keys.json'}", f"hydra.run.dir={out}"],
+        cwd=REPO, env=ENV, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    rows = [json.loads(x) for x in (out / "trials.jsonl").read_text().splitlines()]
+    assert len(rows) == 1
+    r = rows[0]
+    assert r["success"] is False and r["failure_reason"] == "one_leg_only"  # the operator's label
+    assert r["label_source"] == "operator" and r["robot"] == "sim" and r["n_pick_steps"] > 0
+    assert r["median_latency_s"] is not None
+    assert "Table I" in proc.stdout and "one_leg_only" in proc.stdout
+    assert (out / "table_i.txt").exists() and (out / "results.json").exists()
+    video = out / "videos" / "trial000_eye_in_hand_rgb.mp4"
+    assert video.exists() and video.stat().st_size > 0
+
+
+def test_eval_real_protective_stop_aborts_the_trial_and_logs_it(tmp_path, sim_cell):
+    """The trial loop's abort path: a protective stop while the cell waits ends the trial."""
+    from diffusion_policy.control.hybrid import HybridController
+    from diffusion_policy.env.real.real_cell import FAULT_PROTECTIVE_STOP, TrialAborted
+
+    class Hover:  # a pick agent that never grasps
+        def reset(self):
+            pass
+
+        def act(self, obs):
+            p = obs["robot_eef_pos"][-1]
+            return np.array([[*p, 0, 0]] * 4, dtype=np.float64)
+
+    sim_cell.abort_on_faults = {FAULT_PROTECTIVE_STOP}
+    try:
+        ctrl = HybridController(sim_cell, max_pick_time_s=20.0, settle_s=0.2)
+        t0 = time.time()
+        import threading
+        threading.Timer(2.0, sim_cell.sim.collide).start()
+        with pytest.raises(TrialAborted) as e:
+            ctrl.run_episode(Hover(), seed=1)
+        assert FAULT_PROTECTIVE_STOP in e.value.faults and time.time() - t0 < 15
+        assert sim_cell.info()["flagged"]
+    finally:
+        sim_cell.abort_on_faults = set()
+        sim_cell.recover_protective_stop()
+        _wait_for(lambda: not int(sim_cell.robot.get_state()["status"]) & STATUS_PROTECTIVE_STOP,
+                  10.0)

@@ -75,6 +75,14 @@ class RealCellConfig:
         return cfg
 
 
+class TrialAborted(RuntimeError):
+    """A fault listed in ``RealCell.abort_on_faults`` happened while the cell was waiting."""
+
+    def __init__(self, faults):
+        super().__init__(f"trial aborted: {', '.join(sorted(faults))}")
+        self.faults = sorted(faults)
+
+
 class _Schedule:
     """Timestamped targets waiting for the feeder (sorted by time)."""
 
@@ -128,7 +136,7 @@ class RealCell:
         self._feeder: threading.Thread | None = None
         self._stop = threading.Event()
         self._lock = threading.Lock()
-        self.latency_log: collections.deque = collections.deque(maxlen=4096)
+        self.abort_on_faults: set[str] = set()  # eval: faults that end a trial at once
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> "RealCell":
@@ -279,11 +287,17 @@ class RealCell:
         return time.time()
 
     def wait_until(self, t_s: float) -> None:
+        """Sleep until wall-clock ``t_s``; raises :class:`TrialAborted` on an abort fault."""
         while True:
+            hit = self.abort_on_faults & self.faults()
+            if hit:
+                self._schedule.clear()
+                self.robot.hold()
+                raise TrialAborted(hit)
             remaining = t_s - time.time()
             if remaining <= 0:
                 return
-            time.sleep(min(remaining, 0.05))
+            time.sleep(min(remaining, 0.02))
 
     def exec_actions(self, actions: np.ndarray, timestamps: np.ndarray) -> None:
         """Schedule targets at wall-clock times; replaces anything scheduled from the first on."""
