@@ -214,6 +214,51 @@ def test_fake_board_as_a_subprocess(tmp_path):
     assert not link.exists()
 
 
+def test_fake_board_in_its_own_process_with_hooks(tmp_path):
+    from diffusion_policy.env.real.fake_arduino import FakeArduinoProcess
+
+    with FakeArduinoProcess(watchdog_ms=200, link_path=tmp_path / "ttyJAWS") as fake, \
+            SerialJaws(fake.port, **FAST) as jaws:
+        assert jaws.set(1, 0)
+        assert _wait(lambda: fake.valves() == (1, 0) and fake.mode == "RUN")
+        fake.pull_cable()
+        assert _wait(lambda: fake.mode == "SAFE" and not jaws.state().link_ok)
+        assert fake.valves() == (1, 0) and fake.trips == 1
+        fake.plug_cable()
+        assert _wait(lambda: jaws.state().link_ok)
+        assert JawFault.WATCHDOG in jaws.state().faults
+    assert not (tmp_path / "ttyJAWS").exists()
+
+
+def test_fake_board_process_dies_with_a_killed_parent():
+    import signal
+    import subprocess
+    import sys
+
+    code = ("from diffusion_policy.env.real.fake_arduino import FakeArduinoProcess\n"
+            "import time\n"
+            "f = FakeArduinoProcess().start()\n"
+            "print(f._proc.pid, flush=True)\n"
+            "time.sleep(60)\n")
+    parent = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    child = int(parent.stdout.readline())
+    parent.send_signal(signal.SIGKILL)
+    parent.wait(10)
+
+    def gone():
+        try:
+            os.kill(child, 0)
+        except ProcessLookupError:
+            return True
+        try:  # reaped by init soon; a zombie counts as gone
+            with open(f"/proc/{child}/stat") as f:
+                return f.read().split()[2] == "Z"
+        except FileNotFoundError:
+            return True
+
+    assert _wait(gone, 5.0)
+
+
 # ---- jaws: set-up errors -----------------------------------------------------------------------
 
 def test_1200_baud_is_refused():

@@ -4,11 +4,13 @@
 the same byte scripts through both and demands identical output); ``FakeArduino`` serves it on an
 ``os.openpty()`` pair so the real serial driver (``jaws.SerialJaws``) talks to it exactly as to the
 board, watchdog included. Hooks simulate a cable pull, lost acknowledgements and a board reset, and
-let a simulated cell read the valve outputs. It never blocks its caller: it runs in its own thread.
+let a simulated cell read the valve outputs. It never blocks its caller: it runs in its own thread,
+or, as ``FakeArduinoProcess``, in its own process (shared-memory valve readout, same hooks).
 """
 from __future__ import annotations
 
 import argparse
+import multiprocessing as mp
 import os
 import re
 import select
@@ -331,6 +333,116 @@ class FakeArduino:
                 self._reply(r)
             if after != before:
                 self._notify_valves(after)
+
+
+_MODES = ("BOOT", "RUN", "SAFE")
+
+
+def _serve_in_process(safe_state, watchdog_ms, link_path, shared, conn) -> None:
+    from diffusion_policy.env.real.process_utils import die_with_parent
+
+    def exit_on_sigterm(*_):
+        raise SystemExit(0)
+
+    die_with_parent()
+    signal.signal(signal.SIGTERM, exit_on_sigterm)
+    fake = FakeArduino(safe_state, watchdog_ms, link_path=link_path)
+    try:
+        fake.start()
+        conn.send(fake.port)
+        while True:
+            shared[0], shared[1] = fake.valves()
+            shared[2], shared[3] = _MODES.index(fake.mode), fake.trips
+            if not conn.poll(0.002):
+                continue
+            name, args = conn.recv()
+            if name == "stop":
+                break
+            getattr(fake, name)(*args)
+            conn.send("ok")
+    except (EOFError, OSError, SystemExit, KeyboardInterrupt):
+        pass  # the parent has gone or asked us to stop
+    finally:
+        fake.stop()
+
+
+class FakeArduinoProcess:
+    """``FakeArduino`` in its own process, so a simulator holding the GIL in the caller's process
+    cannot delay the board's replies. Same hooks (synchronous: applied when they return); valve
+    outputs, mode and trips are read from shared memory, fresh within ~2 ms. Dies with its parent.
+    """
+
+    def __init__(self, safe_state: str = "HOLD", watchdog_ms: int = 500,
+                 link_path: str | os.PathLike | None = None, start_timeout_s: float = 20.0):
+        JawProtocol(safe_state, watchdog_ms)  # validate here, in the caller
+        ctx = mp.get_context("spawn")  # never fork a process that may already run threads
+        self._shared = ctx.RawArray("i", 4)
+        self._conn, child_conn = ctx.Pipe()
+        self._proc = ctx.Process(target=_serve_in_process, name="fake-arduino", daemon=True,
+                                 args=(safe_state, watchdog_ms,
+                                       None if link_path is None else str(link_path),
+                                       self._shared, child_conn))
+        self._lock = threading.Lock()
+        self._start_timeout_s = start_timeout_s
+        self.port = ""
+
+    def start(self) -> "FakeArduinoProcess":
+        if not self._proc.is_alive() and self._proc.exitcode is None:
+            self._proc.start()
+            if not self._conn.poll(self._start_timeout_s):
+                self._proc.terminate()
+                raise RuntimeError("fake jaw board process did not start in "
+                                   f"{self._start_timeout_s} s")
+            self.port = self._conn.recv()
+        return self
+
+    def stop(self) -> None:
+        if self._proc.is_alive():
+            with self._lock:
+                try:
+                    self._conn.send(("stop", ()))
+                except (OSError, BrokenPipeError):
+                    pass
+            self._proc.join(3.0)
+            if self._proc.is_alive():
+                self._proc.terminate()
+                self._proc.join(2.0)
+
+    def __enter__(self) -> "FakeArduinoProcess":
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+    def _call(self, name: str, *args) -> None:
+        with self._lock:
+            self._conn.send((name, args))
+            if not self._conn.poll(5.0):
+                raise RuntimeError(f"fake jaw board process did not answer {name}()")
+            self._conn.recv()
+
+    def pull_cable(self, close: bool = False) -> None:
+        self._call("pull_cable", close)
+
+    def plug_cable(self) -> None:
+        self._call("plug_cable")
+
+    def drop_replies(self, n: int, prefix: str = "") -> None:
+        self._call("drop_replies", n, prefix)
+
+    def reboot(self) -> None:
+        self._call("reboot")
+
+    def valves(self) -> tuple[int, int]:
+        return int(self._shared[0]), int(self._shared[1])
+
+    @property
+    def mode(self) -> str:
+        return _MODES[self._shared[2]]
+
+    @property
+    def trips(self) -> int:
+        return int(self._shared[3])
 
 
 def main(argv: list[str] | None = None) -> int:
