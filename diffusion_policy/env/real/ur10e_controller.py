@@ -45,7 +45,8 @@ STATE_SPECS = make_specs({
     "robot_joint_pos": np.zeros(6), "robot_tcp_pose": np.zeros(6), "robot_eef_pos": np.zeros(3),
     "servo_target": np.zeros(3), "robot_time_s": 0.0, "timestamp": 0.0, "status": np.int64(0),
     "n_rejected": np.int64(0), "n_step_limited": np.int64(0), "n_box_clamped": np.int64(0),
-    "n_stale": np.int64(0), "n_protective_stops": np.int64(0), "cycle_start_s": 0.0,
+    "n_stale": np.int64(0), "n_protective_stops": np.int64(0), "n_commands": np.int64(0),
+    "last_waypoint_t": 0.0, "cycle_start_s": 0.0,
 })
 
 
@@ -444,7 +445,8 @@ class ControlLoop:
         self.ring = state_ring
         self.box = WorkspaceBox(cfg.workspace_low_m, cfg.workspace_high_m)
         self.rotvec = np.asarray(cfg.tool_rotvec, dtype=np.float64)
-        self.n_rejected = self.n_stale = self.n_protective_stops = 0
+        self.n_rejected = self.n_stale = self.n_protective_stops = self.n_commands = 0
+        self.last_waypoint_t = 0.0  # requested time of the last waypoint taken (latency probes)
         self.status = 0
         self.last_command_s = time.monotonic()
         self.protective_since_s: float | None = None
@@ -498,6 +500,7 @@ class ControlLoop:
         """Apply queued commands; False when a stop was requested."""
         for code, pos, t in zip(cmds["cmd"], cmds["pos"], cmds["t"]):
             self.last_command_s = time.monotonic()
+            self.n_commands += 1
             self.status &= ~STATUS_WATCHDOG_HOLD
             if code == CMD_STOP:
                 return False
@@ -524,6 +527,7 @@ class ControlLoop:
                 t_plan = max(float(t) - 0.5 * self.cfg.blend_s, now + self.cfg.dt_s)
                 self.interp.schedule(pos, t_plan, now, self.cfg.max_speed_mps,
                                      keep_past_s=self.cfg.blend_s)
+                self.last_waypoint_t = float(t)
         return True
 
     def cycle(self, cmds: dict) -> bool:
@@ -596,7 +600,8 @@ class ControlLoop:
             "status": self.status, "n_rejected": self.n_rejected,
             "n_step_limited": self.limiter.n_step_limited,
             "n_box_clamped": self.box.report.n_box_clamped, "n_stale": self.n_stale,
-            "n_protective_stops": self.n_protective_stops, "cycle_start_s": now,
+            "n_protective_stops": self.n_protective_stops, "n_commands": self.n_commands,
+            "last_waypoint_t": self.last_waypoint_t, "cycle_start_s": now,
         })
 
 
