@@ -106,6 +106,11 @@ def test_set_without_wait_returns_at_once(fake, jaws):
     assert jaws.set(1, 1, wait=False) is True
     assert time.monotonic() - t0 < jaws.ack_timeout_s / 2
     assert _wait(lambda: jaws.state().jaws == (1, 1)) and fake.valves() == (1, 1)
+    for i in range(400):  # a long session of fire-and-forget commands keeps no backlog
+        jaws.set(i % 2, 0, wait=False)
+        time.sleep(0.0005)
+    assert len(jaws._done) <= 256
+    assert jaws.set(1, 0) and _wait(lambda: fake.valves() == (1, 0))
 
 
 def test_garbage_from_the_board_is_flagged_not_fatal(fake, jaws):

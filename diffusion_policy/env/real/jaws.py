@@ -84,15 +84,6 @@ class JawDevice(Protocol):
 
     def set(self, left: int, right: int, wait: bool = True) -> bool: ...
 
-    def _wake_io(self) -> None:
-        """Cut the I/O thread's read wait short so a new command goes out at once."""
-        ser = self._serial
-        if ser is not None and hasattr(ser, "cancel_read"):
-            try:
-                ser.cancel_read()
-            except (OSError, ValueError):
-                pass  # closing under us: the thread notices on its next read
-
     def state(self) -> JawState: ...
 
     def clear_faults(self) -> None: ...
@@ -240,9 +231,13 @@ class SerialJaws:
                 if left_s <= 0 or not self._link_ok:
                     return False
                 self._cv.wait(left_s)
-            if len(self._done) > 256:  # results of set(wait=False) nobody asked for
-                self._done = {k: v for k, v in self._done.items() if k > rid - 64}
-            return self._done.pop(rid)
+            return self._done[rid]
+
+    def _finish(self, rid: int, acknowledged: bool) -> None:
+        """Record a request's outcome (caller holds the lock); keeps only the recent ones."""
+        self._done[rid] = acknowledged
+        if len(self._done) > 256:  # set(wait=False) results nobody reads
+            self._done = {k: v for k, v in self._done.items() if k > rid - 64}
 
     def _wake_io(self) -> None:
         """Cut the I/O thread's read wait short so a new command goes out at once."""
@@ -417,9 +412,9 @@ class SerialJaws:
             self._link_ok = False
             self._faults |= JawFault.LINK_LOST
             if self._pending is not None:
-                self._done[self._pending["rid"]] = False
+                self._finish(self._pending["rid"], False)
             if self._request is not None:
-                self._done[self._request[0]] = False
+                self._finish(self._request[0], False)
             self._pending = self._request = None
             self._cv.notify_all()
         self._next_connect_s = time.monotonic() + self.reconnect_s
@@ -439,7 +434,7 @@ class SerialJaws:
                     rid, left, right = self._request
                     self._request = None
                     if self._pending is not None:  # superseded before its ack: not done
-                        self._done[self._pending["rid"]] = False
+                        self._finish(self._pending["rid"], False)
                     self._pending = dict(seq=self._next_seq(), jaws=(left, right), rid=rid,
                                          sent_s=now, tries=1)
                     msg = f"J {left} {right} {self._pending['seq']}"
@@ -450,7 +445,7 @@ class SerialJaws:
                         log.error("jaw command J %d %d not acknowledged after %d tries",
                                   *p["jaws"], p["tries"])
                         self._faults |= JawFault.ACK_TIMEOUT
-                        self._done[p["rid"]] = False
+                        self._finish(p["rid"], False)
                         self._pending = None
                         self._cv.notify_all()
                     else:
@@ -474,7 +469,7 @@ class SerialJaws:
                 self._report(jaws, now, mode="RUN")
                 p = self._pending
                 if p is not None and seq == p["seq"]:
-                    self._done[p["rid"]] = jaws == p["jaws"]
+                    self._finish(p["rid"], jaws == p["jaws"])
                     self._pending = None
             elif kind == "HB" and len(tok) == 6:
                 self._report((int(tok[2]), int(tok[3])), now, mode=tok[4], trips=int(tok[5]))
