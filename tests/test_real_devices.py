@@ -59,7 +59,7 @@ def test_set_is_acknowledged_and_applied_state_read_back(fake, jaws):
     assert jaws.set(True, True) and fake.valves() == (1, 1)
     n_sent = len(fake.received)
     assert jaws.set(1, 1)  # repeating the applied state sends no command
-    assert not any(line.startswith("J") for line in fake.received[n_sent:])
+    assert not any(line.startswith("J") for line in list(fake.received)[n_sent:])
     with pytest.raises(ValueError, match="use 0"):
         jaws.set(2, 0)
 

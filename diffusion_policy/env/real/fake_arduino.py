@@ -18,6 +18,7 @@ import signal
 import threading
 import time
 import tty
+from collections import deque
 from collections.abc import Callable
 from pathlib import Path
 
@@ -141,9 +142,9 @@ class FakeArduino:
     Hooks: ``pull_cable(close=False)`` (the board keeps running, bytes are lost both ways; with
     ``close=True`` the pty is closed so the host's reads fail, as when a USB device vanishes),
     ``plug_cable()``, ``drop_replies(n, prefix)`` (lose the next n replies starting with prefix),
-    ``reply_delay_s``,
-    ``reboot()`` (a reset: valves de-energised, BOOT mode, banner), ``valves()`` and ``on_valves``
-    (called from the fake's thread with ``(left, right)`` whenever an output changes).
+    ``reply_delay_s`` (late replies), ``reboot()`` (a reset: valves de-energised, BOOT mode,
+    banner), ``valves()`` and ``on_valves`` (called from the fake's thread with ``(left, right)``
+    whenever an output changes). ``received`` keeps the last 10,000 lines the board received.
     """
 
     def __init__(self, safe_state: str = "HOLD", watchdog_ms: int = 500,
@@ -165,7 +166,7 @@ class FakeArduino:
         self._thread: threading.Thread | None = None
         self._master = self._slave = -1
         self._slave_name = ""
-        self.received: list[str] = []  # every complete line the board received, for tests
+        self.received: deque[str] = deque(maxlen=10_000)  # lines the board received, for tests
         self._rx_line = bytearray()
         self._open_pty()
 
