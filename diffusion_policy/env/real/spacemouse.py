@@ -186,12 +186,19 @@ class SpaceMouseTeleop:
             self._command = TeleopCommand(c.t_s, c.v_xyz_mps, self.toggler.jaws, c.buttons, c.ok)
 
     def _read_once(self) -> None:
-        state = self.device.read()
-        buttons = tuple(int(b) for b in state.buttons)
-        v = self.mapping.velocity((state.x, state.y, state.z))
-        with self._lock:
-            jaws = self.toggler.update(buttons)
-            self._command = TeleopCommand(self.clock(), v, jaws, buttons)
+        """Drain the reports waiting (one per ``read()``), toggling on each, so no lag builds up
+        and a short press between two polls still counts."""
+        t_report = None
+        for _ in range(32):
+            state = self.device.read()
+            if state.t == t_report:  # nothing new arrived
+                break
+            t_report = state.t
+            buttons = tuple(int(b) for b in state.buttons)
+            v = self.mapping.velocity((state.x, state.y, state.z))
+            with self._lock:
+                jaws = self.toggler.update(buttons)
+                self._command = TeleopCommand(self.clock(), v, jaws, buttons)
 
     def _run(self) -> None:
         while not self._stop.is_set():
