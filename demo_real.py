@@ -1,9 +1,9 @@
 """Record SpaceMouse demonstrations on the real cell: ``python demo_real.py [overrides]``.
 
 Keys (terminal, works over SSH): ``c`` home + start an episode, ``s`` stop and save it, Backspace
-then ``y`` delete the last saved episode, ``q`` quit. Each control step stores the observation
-and the commanded action ``[x, y, z, g_L, g_R]`` (the target sent for the next step) with the
-same keys and layout as the simulated demos, so ``train.py`` trains on them unchanged. An
+then ``y`` delete the last saved episode, ``q`` quit. Each control step stores the newest aligned
+observation, the commanded action ``[x, y, z, g_L, g_R]`` (the target sent for the next step) and
+the step's wall-clock ``timestamp``, with the same keys and layout as the simulated demos, so ``train.py`` trains on them unchanged. An
 episode is published to the store only when it is saved whole; a crash, Ctrl-C or SIGTERM loses
 at most the unsaved one. ``robot=sim`` runs the same stack against simulated hardware.
 
@@ -61,9 +61,10 @@ class EpisodeRecorder:
         self.steps, self.faults = [], set()
         self.start_time = time.time()
 
-    def add(self, obs: dict, action: np.ndarray, keys) -> None:
+    def add(self, obs: dict, action: np.ndarray, keys, t_step: float) -> None:
+        """One control step: the newest observation and the target commanded at ``t_step``."""
         step = {k: obs[k][-1] for k in keys}
-        step["timestamp"] = obs["timestamp"][-1]
+        step["timestamp"] = t_step
         step["action"] = action.astype(np.float32)
         self.steps.append(step)
 
@@ -136,7 +137,7 @@ def run(cfg: DictConfig) -> int:
             obs = cell.get_obs(1)
             faults = cell.faults()
             if rec.active:
-                rec.add(obs, action, obs_keys)
+                rec.add(obs, action, obs_keys, t_now)
                 new = faults - rec.faults
                 if new:
                     rec.faults |= new

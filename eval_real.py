@@ -110,6 +110,87 @@ def _wait_key(keys_src, status, want, prompt: str, pending: list):
         time.sleep(0.02)
 
 
+def _recover(cell, status, timeout_s: float = 60.0) -> bool:
+    """Unlock a protective stop (after the UR's delay) and wait until the arm is servoing."""
+    from diffusion_policy.env.real.ur10e_controller import STATUS_PROTECTIVE_STOP
+
+    cell.recover_protective_stop()
+    deadline = time.time() + timeout_s
+    while time.time() < deadline:
+        if not int(cell.robot.get_state()["status"]) & STATUS_PROTECTIVE_STOP:
+            status.say("protective stop cleared")
+            return True
+        time.sleep(0.1)
+    status.say("protective stop NOT cleared: check the teach pendant")
+    return False
+
+
+def run_trial(cell, ctrl, agent, cfg, trial: int, keys_src, status, pending: list, method: str,
+              ckpt_path, out: Path):
+    """One trial: run, stop videos, label; returns ``(row, aborted)`` (``row`` None: operator quit
+    before labelling)."""
+    from diffusion_policy.env.real.keyboard import LABEL_KEYS, Command
+    from diffusion_policy.env.real.real_cell import TrialAborted
+
+    videos = []
+    if cfg.video:
+        for key, cam in cell.cameras.items():
+            path = out / "videos" / f"trial{trial:03d}_{key}.mp4"
+            path.parent.mkdir(parents=True, exist_ok=True)
+            cam.start_video(str(path))
+            videos.append(str(path))
+    status.say(f"trial {trial + 1}: running ({method})")
+    t_wall = time.time()
+    aborted, result = None, None
+    try:
+        result = ctrl.run_episode(agent, seed=trial,
+                                  reset_options={"exemplar": cfg.exemplar})
+    except TrialAborted as e:
+        aborted = e
+        status.say(f"trial {trial + 1}: ABORTED ({', '.join(e.faults)})")
+    finally:
+        for cam in cell.cameras.values():
+            if cfg.video:
+                cam.stop_video()
+    info = cell.info()
+    if aborted is not None:
+        success, reason = False, "aborted"
+    elif cfg.label == "sim":
+        truth = info.get("sim_info", {})
+        success, reason = bool(truth.get("success")), truth.get("failure_reason")
+    else:
+        ev = _wait_key(keys_src, status, lambda e: e.command is Command.LABEL,
+                       "label the trial: " + " | ".join(f"{k} {v}"
+                                                       for k, v in LABEL_KEYS.items()),
+                       pending)
+        if ev is None:
+            status.say("quit before labelling: this trial is not logged")
+            return None, aborted
+        success = ev.label == "success"
+        reason = None if success else ev.label
+    cell.label(success, reason)
+    row = dict(method=method, exemplar=cfg.exemplar, trial=trial, seed=trial,
+               success=bool(success), failure_reason=reason,
+               time_s=(result.total_time_s if result is not None
+                       else time.time() - t_wall),
+               robot=cfg.robot, checkpoint=str(ckpt_path), faults=info["faults"],
+               flagged=info["flagged"], label_source=cfg.label,
+               stable_grasp=None if result is None else result.stable_grasp,
+               pick_time_s=None if result is None else result.pick_time_s,
+               n_pick_steps=None if result is None else result.n_pick_steps,
+               grasp_pos=None if result is None else result.grasp_pos,
+               n_stale_actions=info.get("n_stale_actions"),
+               n_latency_dropped=getattr(agent, "n_dropped", None),
+               median_latency_s=float(np.median(agent.latencies_s))
+               if getattr(agent, "latencies_s", None) else None,
+               commanded_jaws=None if result is None else result.commanded_jaws,
+               applied_jaws=None if result is None else result.applied_jaws,
+               videos=videos, wall_start=t_wall)
+    if cfg.robot == "sim":
+        row["sim_info"] = info.get("sim_info")
+    return row, aborted
+
+
 def run(cfg: DictConfig) -> int:
     import torch
 
@@ -117,9 +198,9 @@ def run(cfg: DictConfig) -> int:
     from diffusion_policy.common.checkpoint import load_policy, read_checkpoint
     from diffusion_policy.control.hybrid import HybridConfig, HybridController
     from diffusion_policy.control.policy_agent import PolicyAgent
-    from diffusion_policy.env.real.keyboard import LABEL_KEYS, Command
+    from diffusion_policy.env.real.keyboard import Command
     from diffusion_policy.env.real.real_cell import (FAULT_CONTROLLER, FAULT_PROTECTIVE_STOP,
-                                                     RealCell, TrialAborted)
+                                                     RealCell)
 
     sigterm_as_keyboard_interrupt()
     torch.set_num_threads(max(1, min(4, os.cpu_count() or 1)))
@@ -161,62 +242,11 @@ def run(cfg: DictConfig) -> int:
                     f"trial {trial + 1}/{cfg.n_trials}: place the carcass, c to start, q to quit",
                     pending) is None:
                 break
-            videos = []
-            if cfg.video:
-                for key, cam in cell.cameras.items():
-                    path = out / "videos" / f"trial{trial:03d}_{key}.mp4"
-                    path.parent.mkdir(parents=True, exist_ok=True)
-                    cam.start_video(str(path))
-                    videos.append(str(path))
-            status.say(f"trial {trial + 1}: running ({method})")
-            t_wall = time.time()
-            aborted, result = None, None
-            try:
-                result = ctrl.run_episode(agent, seed=trial,
-                                          reset_options={"exemplar": cfg.exemplar})
-            except TrialAborted as e:
-                aborted = e
-                status.say(f"trial {trial + 1}: ABORTED ({', '.join(e.faults)})")
-            finally:
-                for cam in cell.cameras.values():
-                    if cfg.video:
-                        cam.stop_video()
-            info = cell.info()
-            if aborted is not None:
-                success, reason = False, "aborted"
-            elif cfg.label == "sim":
-                truth = info.get("sim_info", {})
-                success, reason = bool(truth.get("success")), truth.get("failure_reason")
-            else:
-                ev = _wait_key(keys_src, status, lambda e: e.command is Command.LABEL,
-                               "label the trial: " + " | ".join(f"{k} {v}"
-                                                               for k, v in LABEL_KEYS.items()),
-                               pending)
-                if ev is None:
-                    status.say("quit before labelling: this trial is not logged")
-                    break
-                success = ev.label == "success"
-                reason = None if success else ev.label
-            cell.label(success, reason)
-            row = dict(method=method, exemplar=cfg.exemplar, trial=trial, seed=trial,
-                       success=bool(success), failure_reason=reason,
-                       time_s=(result.total_time_s if result is not None
-                               else time.time() - t_wall),
-                       robot=cfg.robot, checkpoint=str(ckpt_path), faults=info["faults"],
-                       flagged=info["flagged"], label_source=cfg.label,
-                       stable_grasp=None if result is None else result.stable_grasp,
-                       pick_time_s=None if result is None else result.pick_time_s,
-                       n_pick_steps=None if result is None else result.n_pick_steps,
-                       grasp_pos=None if result is None else result.grasp_pos,
-                       n_stale_actions=info.get("n_stale_actions"),
-                       n_latency_dropped=agent.n_dropped,
-                       median_latency_s=float(np.median(agent.latencies_s))
-                       if agent.latencies_s else None,
-                       commanded_jaws=None if result is None else result.commanded_jaws,
-                       applied_jaws=None if result is None else result.applied_jaws,
-                       videos=videos, wall_start=t_wall)
-            if cfg.robot == "sim":
-                row["sim_info"] = info.get("sim_info")
+            row, aborted = run_trial(cell, ctrl, agent, cfg, trial, keys_src, status, pending,
+                                     method, ckpt_path, out)
+            if row is None:
+                break
+            success, reason = row["success"], row["failure_reason"]
             log.append(row)
             n_done += 1
             status.say(f"trial {trial + 1}: {'SUCCESS' if success else 'FAILED'}"
@@ -227,12 +257,7 @@ def run(cfg: DictConfig) -> int:
                         "protective stop: clear the cell, then c to unlock and continue "
                         "(q quits)", pending) is None:
                     break
-                cell.recover_protective_stop()
-                deadline = time.time() + 60
-                while FAULT_PROTECTIVE_STOP in cell.faults() and time.time() < deadline:
-                    time.sleep(0.1)
-                    if not int(cell.robot.get_state()["status"]) & 1:
-                        break
+                _recover(cell, status)
     except KeyboardInterrupt:
         status.say("interrupted: stopping (logged trials are kept)")
     finally:

@@ -483,7 +483,7 @@ def test_demo_real_on_sim_records_two_episodes_in_the_dataset_layout(demo_store)
     assert rb["timestamp"].dtype == np.float64 and rb["robot_joint_pos"].shape[1:] == (6,)
     ep = rb.get_episode(0)
     dt = np.diff(ep["timestamp"])
-    assert np.median(dt) == pytest.approx(0.1, abs=0.03)  # control frequency
+    assert np.median(dt) == pytest.approx(0.1, abs=0.02) and dt.min() > 0  # control frequency
     assert set(np.unique(ep["action"][:, 3:])) <= {0.0, 1.0}
     assert ep["action"][-1, 3:].tolist() == [1.0, 1.0]  # the operator closed both jaws
     assert ep["action"][:, 1].max() - ep["action"][0, 1] > 0.03  # moved +y as commanded
@@ -559,6 +559,7 @@ def test_scripts_have_help(script):
     assert proc.returncode == 0 and "robot" in proc.stdout
 
 
+@pytest.mark.slow  # trains a tiny policy first (~70 s on 2 cores)
 def test_eval_real_on_sim_runs_one_labelled_trial_from_a_trained_checkpoint(demo_store, tmp_path):
     """train.py on the demo_real store (unchanged), then eval_real.py robot=sim for one trial."""
     run = tmp_path / "train"
@@ -596,30 +597,42 @@ def test_eval_real_on_sim_runs_one_labelled_trial_from_a_trained_checkpoint(demo
 
 
 def test_eval_real_protective_stop_aborts_the_trial_and_logs_it(tmp_path, sim_cell):
-    """The trial loop's abort path: a protective stop while the cell waits ends the trial."""
+    """eval_real's trial: a protective stop mid-trial ends it at once, logged as aborted."""
+    import threading
+
+    from omegaconf import OmegaConf
+
+    sys.path.insert(0, str(REPO))
+    import eval_real
+    from diffusion_policy.common.eval_report import read_jsonl
     from diffusion_policy.control.hybrid import HybridController
-    from diffusion_policy.env.real.real_cell import FAULT_PROTECTIVE_STOP, TrialAborted
+    from diffusion_policy.env.real.keyboard import ScriptedKeys
+    from diffusion_policy.env.real.real_cell import FAULT_PROTECTIVE_STOP
+    from diffusion_policy.env.real.session import StatusLine
 
     class Hover:  # a pick agent that never grasps
         def reset(self):
             pass
 
         def act(self, obs):
-            p = obs["robot_eef_pos"][-1]
-            return np.array([[*p, 0, 0]] * 4, dtype=np.float64)
+            return np.array([[*obs["robot_eef_pos"][-1], 0, 0]] * 4, dtype=np.float64)
 
+    cfg = OmegaConf.create(dict(video=False, exemplar="chi_1", label="operator", robot="sim"))
+    log = eval_real.JsonlLog(tmp_path / "trials.jsonl")
     sim_cell.abort_on_faults = {FAULT_PROTECTIVE_STOP}
     try:
         ctrl = HybridController(sim_cell, max_pick_time_s=20.0, settle_s=0.2)
-        t0 = time.time()
-        import threading
         threading.Timer(2.0, sim_cell.sim.collide).start()
-        with pytest.raises(TrialAborted) as e:
-            ctrl.run_episode(Hover(), seed=1)
-        assert FAULT_PROTECTIVE_STOP in e.value.faults and time.time() - t0 < 15
-        assert sim_cell.info()["flagged"]
+        t0 = time.time()
+        row, aborted = eval_real.run_trial(sim_cell, ctrl, Hover(), cfg, 0, ScriptedKeys([]),
+                                           StatusLine(), [], "hover", "none.ckpt", tmp_path)
+        assert time.time() - t0 < 15  # ended by the stop, not by the 20 s pick budget
+        log.append(row)
     finally:
+        log.close()
         sim_cell.abort_on_faults = set()
-        sim_cell.recover_protective_stop()
-        _wait_for(lambda: not int(sim_cell.robot.get_state()["status"]) & STATUS_PROTECTIVE_STOP,
-                  10.0)
+        assert eval_real._recover(sim_cell, StatusLine(), timeout_s=15)
+    assert aborted is not None and FAULT_PROTECTIVE_STOP in aborted.faults
+    (logged,) = read_jsonl(tmp_path / "trials.jsonl")
+    assert logged["success"] is False and logged["failure_reason"] == "aborted"
+    assert FAULT_PROTECTIVE_STOP in logged["faults"] and logged["flagged"]

@@ -84,7 +84,7 @@ class _SimServer:
 
     def __init__(self, cfg: SimHardwareConfig, targets: SharedRing, state: SharedRing,
                  cams: dict, commands: SharedCommandQueue, replies):
-        from diffusion_policy.env.real.fake_arduino import FakeArduino
+        from diffusion_policy.env.real.fake_arduino import FakeArduinoProcess
         from diffusion_policy.env.sim import make_sim_cell
 
         self.cfg = cfg
@@ -92,11 +92,10 @@ class _SimServer:
         self.cell.reset(seed=cfg.seed)
         self.targets, self.state, self.cams = targets, state, cams
         self.commands, self.replies = commands, replies
-        self.valves = (0, 0)
         self.link_dir = tempfile.mkdtemp(prefix="chicgrasp-simjaws-")
-        self.arduino = FakeArduino(cfg.jaw_safe_state, cfg.jaw_watchdog_ms,
-                                   link_path=os.path.join(self.link_dir, "ttyJAWS"),
-                                   on_valves=self._on_valves).start()
+        # the board in its own process: physics holding this process's GIL cannot delay it
+        self.arduino = FakeArduinoProcess(cfg.jaw_safe_state, cfg.jaw_watchdog_ms,
+                                          link_path=os.path.join(self.link_dir, "ttyJAWS")).start()
         self.stalled: set[str] = set()
         self.protective_since: float | None = None
         self.unlock_seq = 0
@@ -106,9 +105,6 @@ class _SimServer:
         self.max_lag_s = 0.0
         self.slip_s = 0.0
         self.publish()
-
-    def _on_valves(self, left: int, right: int) -> None:
-        self.valves = (int(left), int(right))
 
     def handles(self) -> dict:
         o = self.cell.get_obs()
@@ -185,7 +181,7 @@ class _SimServer:
                                   f"{np.linalg.norm(self.target - eef):.2f} m from the TCP")
         if self.protective_since is not None:
             self.target = eef.astype(np.float64)  # brakes applied where it is
-        action = np.concatenate([self.target, self.valves]).astype(np.float64)
+        action = np.concatenate([self.target, self.arduino.valves()]).astype(np.float64)
         self.cell.exec_actions(action[None], np.array([self.cell.now() + self.cell.control_dt_s]))
         self.publish()
 
@@ -272,8 +268,9 @@ class SimHardware:
         self.commands = SharedCommandQueue.create(SIM_CMD_SPECS, 64)
         self._replies = self._ctx.Queue()
         self.handles: SimHardwareHandles | None = None
+        # not a daemon: it starts the fake board's process; it still dies with us (PDEATHSIG)
         self.process = self._ctx.Process(
-            target=_sim_main, name="sim-hardware", daemon=True,
+            target=_sim_main, name="sim-hardware", daemon=False,
             args=(cfg, self.targets.handle, self.state.handle,
                   {k: r.handle for k, r in self.cam_rings.items()}, self.commands.handle,
                   self._replies, os.getpid()))
