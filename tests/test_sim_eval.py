@@ -199,3 +199,210 @@ def test_policy_agent_errors_are_clear():
         agent.act(cell_like_obs(t=1))
     with pytest.raises(ValueError, match="shape_meta"):
         PolicyAgent(torch.nn.Linear(1, 1))
+
+
+# ----------------------------------------------------------------------------------------------
+# Demo plan (pure): which seeds are attempted and kept
+# ----------------------------------------------------------------------------------------------
+
+class _InstantPool:
+    """Runs tasks on a deterministic outcome table, handles resolved out of submission order."""
+
+    def __init__(self, outcome):
+        self.outcome = outcome
+
+    def submit(self, task):
+        result = {"record": {"success": self.outcome(task.exemplar, task.seed)}}
+
+        class H:
+            def get(self_inner):
+                return result
+        return H()
+
+
+@pytest.mark.parametrize("window", [1, 3, 8])
+def test_demo_plan_keeps_first_successes_in_order_whatever_the_window(window):
+    from diffusion_policy.scripts.generate_sim_demos import DemoPlan, collect_demos, split_quota
+
+    quota = split_quota(7, ["chi_1", "chi_2", "chi_3"])
+    assert quota == {"chi_1": 3, "chi_2": 2, "chi_3": 2}
+    plan = DemoPlan(quota, {"chi_1": 0, "chi_2": 100, "chi_3": 200}, max_attempts=50)
+    fails = lambda ex, seed: seed % 3 == 1 or (ex == "chi_3" and seed < 204)  # noqa: E731
+    discarded = []
+    kept = [(t.exemplar, t.seed, n) for t, _, n in collect_demos(
+        _InstantPool(lambda ex, s: not fails(ex, s)), plan, window,
+        on_discard=lambda t, rec: discarded.append((t.exemplar, t.seed)))]
+    assert kept == [("chi_1", 0, 1), ("chi_1", 2, 2), ("chi_1", 3, 1), ("chi_2", 101, 2),
+                    ("chi_2", 102, 1), ("chi_3", 204, 5), ("chi_3", 206, 2)]
+    assert plan.attempts == {"chi_1": 4, "chi_2": 3, "chi_3": 7}
+    assert sorted(discarded) == [("chi_1", 1), ("chi_2", 100), ("chi_3", 200), ("chi_3", 201),
+                                 ("chi_3", 202), ("chi_3", 203), ("chi_3", 205)]
+
+
+def test_demo_plan_gives_up_after_max_attempts():
+    from diffusion_policy.scripts.generate_sim_demos import DemoPlan, collect_demos
+
+    plan = DemoPlan({"chi_1": 2, "chi_2": 1}, {"chi_1": 0, "chi_2": 0}, max_attempts=4)
+    kept = list(collect_demos(_InstantPool(lambda ex, s: ex == "chi_2"), plan, 4))
+    assert [(t.exemplar, t.seed) for t, _, _ in kept] == [("chi_2", 0)]
+    assert plan.attempts == {"chi_1": 4, "chi_2": 1} and plan.done
+
+
+# ----------------------------------------------------------------------------------------------
+# SimRunner on the kinematic test fake (fast): order, workers, training metrics
+# ----------------------------------------------------------------------------------------------
+
+def _fake_runner(tmp_path, **kw):
+    from diffusion_policy.env_runner.sim_runner import SimRunner
+
+    args = dict(cell={"cameras": ["eye_in_hand_rgb"], "image_hw": [16, 16]},
+                exemplars=["chi_1", "chi_2"], n_episodes_per_exemplar=3, seed=5,
+                cell_factory=FAKE_FACTORY, progress=False, output_dir=str(tmp_path))
+    args.update(kw)
+    return SimRunner(**args)
+
+
+def test_runner_records_do_not_depend_on_worker_count(tmp_path):
+    from diffusion_policy.env_runner.sim_runner import AgentSpec
+    from kinematic_fake_cell import FakeCellOracleAgent
+
+    spec = AgentSpec("agent", agent=FakeCellOracleAgent(miss_every=0))
+    one = _fake_runner(tmp_path, n_workers=1).evaluate(spec)
+    two = _fake_runner(tmp_path, n_workers=2).evaluate(spec)
+    keys = ("exemplar", "seed", "success", "failure_reason", "time_s", "n_pick_steps")
+    assert [tuple(r[k] for k in keys) for r in one["rows"]] == \
+        [tuple(r[k] for k in keys) for r in two["rows"]]
+    assert [(r["exemplar"], r["seed"]) for r in one["rows"]] == \
+        [("chi_1", 5), ("chi_1", 6), ("chi_1", 7), ("chi_2", 5), ("chi_2", 6), ("chi_2", 7)]
+    assert all(r["success"] for r in one["rows"])
+    # jaw timelines for the Fig. 5 plot: commanded right jaw closes before the left
+    tl = one["timelines"][0]
+    first_closed = [tl["commanded_t"][np.argmax(tl["commanded"][:, j] > 0.5)] for j in (0, 1)]
+    assert first_closed[1] < first_closed[0]
+
+
+def test_runner_run_gives_training_metrics_and_a_video(tmp_path):
+    # a policy that never closes its left jaw: every episode times out
+    runner = _fake_runner(tmp_path, n_workers=1, n_episodes_per_exemplar=2, n_videos=1,
+                          shape_meta={"obs": {"eye_in_hand_rgb": {"shape": [3, 16, 16],
+                                                                  "type": "rgb"},
+                                              "robot_joint_pos": {"shape": [6]},
+                                              "jaw_state": {"shape": [2]}},
+                                      "action": {"shape": [5]}},
+                          controller={"max_pick_time_s": 1.0})
+    policy = TinyPolicy(n_action_steps=4, jaw_values=(0.2, 0.9))
+    metrics = runner.run(policy)
+    assert metrics["test/success_rate"] == 0.0 and metrics["test/n_episodes"] == 4
+    assert metrics["test/success_rate/chi_1"] == 0.0 and metrics["test/failures/timeout"] == 4
+    assert math.isnan(metrics["test/mean_pick_time_s"])
+    video = Path(metrics["test/video"])
+    assert video.is_file() and video.stat().st_size > 1000 and "run_0000" in str(video)
+    assert policy.n_resets == 4
+    again = runner.run(policy)  # the in-process cell is reused; a new run directory
+    assert "run_0001" in again["test/video"]
+
+
+def test_bad_exemplar_and_agent_are_one_clear_error(tmp_path):
+    from diffusion_policy.env_runner.sim_runner import SimRunner
+
+    runner = SimRunner(exemplars=["chi_9"], n_episodes_per_exemplar=1, progress=False)
+    with pytest.raises(ValueError, match="chi_9"):
+        runner.evaluate("scripted")
+    with pytest.raises(ValueError, match="unknown scripted expert style 'wild'"):
+        runner.agent_spec("scripted:wild")
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        runner.agent_spec(str(tmp_path / "missing.ckpt"))
+
+
+# ----------------------------------------------------------------------------------------------
+# The real simulated cell: demo generation and eval_sim.py (tiny runs)
+# ----------------------------------------------------------------------------------------------
+
+def test_generate_sim_demos_real_cell_store_loads(tmp_path, capsys):
+    from diffusion_policy.scripts.generate_sim_demos import SEED_BLOCK, main
+
+    store = tmp_path / "demos.zarr"
+    common = ["-o", str(store), "--workers", "1", "--cameras", "eye_in_hand_rgb",
+              "--image-size", "32", "--no-progress"]
+    assert main(["--n", "2", "--exemplars", "chi_1,chi_2"] + common) == 0
+    out = capsys.readouterr().out
+    assert "wrote 2 demos" in out and "chi_1" in out and "demos/min" in out
+
+    rb = ReplayBuffer.create_from_path(store, mode="r")
+    assert rb.n_episodes == 2
+    expect = {"action": (np.float32, (5,)), "eye_in_hand_rgb": (np.uint8, (32, 32, 3)),
+              "robot_joint_pos": (np.float32, (6,)), "robot_eef_pos": (np.float32, (3,)),
+              "jaw_state": (np.float32, (2,)), "timestamp": (np.float64, ())}
+    for key, (dtype, shape) in expect.items():
+        assert rb[key].dtype == dtype and rb[key].shape[1:] == shape, key
+    assert any(k.startswith("oracle_") for k in rb.keys())
+    assert "left_rgb" not in rb.keys()
+    for i, ex in enumerate(["chi_1", "chi_2"]):
+        m = rb.episode_meta(i)
+        assert (m["exemplar"], m["seed"], m["success"]) == (ex, i * SEED_BLOCK, True)
+        assert m["attempts"] >= 1 and "start_time" in m
+        ep = rb.get_episode(i)
+        a = ep["action"]
+        assert set(np.unique(a[:, 3:])) <= {0.0, 1.0}
+        # a demo is the pick phase up to the stable grasp: it ends with 3 both-closed commands
+        assert np.all(a[-3:, 3:] == 1.0) and not np.all(a[-4, 3:] == 1.0)
+        assert len(a) == m["n_pick_steps"]
+        np.testing.assert_allclose(np.diff(ep["timestamp"]), 0.1, atol=1e-6)
+        assert ep["jaw_state"][0].tolist() == [0.0, 0.0]
+
+    sampler = SequenceSampler(rb, sequence_length=16, pad_before=1, pad_after=7,
+                              keys=["eye_in_hand_rgb", "robot_joint_pos", "jaw_state", "action"],
+                              key_first_k={"eye_in_hand_rgb": 2, "robot_joint_pos": 2,
+                                           "jaw_state": 2})
+    assert len(sampler) > 0
+    s = sampler.sample_sequence(len(sampler) - 1)
+    assert s["eye_in_hand_rgb"].shape == (2, 32, 32, 3) and s["action"].shape == (16, 5)
+
+    # appending continues the store: chi_1's next demo starts after its last seed
+    assert main(["--n", "1", "--exemplars", "chi_1"] + common) == 0
+    rb = ReplayBuffer.create_from_path(store, mode="r")
+    assert rb.n_episodes == 3 and rb.episode_meta(2)["exemplar"] == "chi_1"
+    assert rb.episode_meta(2)["seed"] > rb.episode_meta(0)["seed"]
+
+
+def test_eval_sim_scripted_real_cell_writes_report(tmp_path):
+    out_dir = tmp_path / "eval"
+    proc = subprocess.run(
+        [sys.executable, "eval_sim.py", "--policy", "scripted", "--n", "1", "--exemplars",
+         "chi_1,chi_3", "--workers", "1", "--video", "1", "-o", str(out_dir), "--no-progress"],
+        capture_output=True, text=True, cwd=REPO, env={**os.environ, "MUJOCO_GL": "egl"},
+        timeout=400)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "Table I" in proc.stdout and "Success Rate" in proc.stdout and "Total" in proc.stdout
+    for name in ("results.json", "episodes.csv", "summary.csv", "episodes.jsonl", "table_i.txt",
+                 "success_failure.png", "failure_reasons.png", "jaw_timeline.png"):
+        assert (out_dir / name).is_file(), name
+    res = json.loads((out_dir / "results.json").read_text())
+    assert [e["exemplar"] for e in res["episodes"]] == ["chi_1", "chi_3"]
+    total = [s for s in res["summary"] if s["exemplar"] == "Total"][0]
+    assert total["total"] == 2 and total["successful"] + total["failed"] == 2
+    videos = sorted((out_dir / "videos").glob("*.mp4"))
+    assert [v.name for v in videos] == ["chi_1_ep000_seed100000.mp4", "chi_3_ep000_seed100000.mp4"]
+    import imageio.v2 as imageio
+
+    reader = imageio.get_reader(str(videos[0]))
+    frame = reader.get_data(0)
+    assert frame.shape == (240, 320, 3) and reader.count_frames() > 10
+    reader.close()
+    record = json.loads((out_dir / "episodes.jsonl").read_text().splitlines()[0])
+    assert record["commanded_jaws"] and record["applied_jaws"] and "info" in record
+
+
+def test_cli_bad_input_is_one_line(tmp_path):
+    r = subprocess.run([sys.executable, "eval_sim.py", "--policy", "dance"], capture_output=True,
+                       text=True, cwd=REPO)
+    assert r.returncode == 2 and "--policy 'dance'" in r.stderr
+    r = subprocess.run([sys.executable, "-m", "diffusion_policy.scripts.generate_sim_demos",
+                        "--cameras", "top_rgb", "-o", str(tmp_path / "x.zarr")],
+                       capture_output=True, text=True, cwd=REPO)
+    assert r.returncode == 2 and "unknown camera(s) ['top_rgb']" in r.stderr
+    assert not (tmp_path / "x.zarr").exists()
+    for cmd in (["eval_sim.py"], ["-m", "diffusion_policy.scripts.generate_sim_demos"]):
+        h = subprocess.run([sys.executable, *cmd, "--help"], capture_output=True, text=True,
+                           cwd=REPO)
+        assert h.returncode == 0 and "usage" in h.stdout

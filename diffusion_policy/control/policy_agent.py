@@ -14,15 +14,23 @@ import torch
 from diffusion_policy.action import ACTION_DIM, binarize_action
 
 
+def _policy_device(policy) -> torch.device:
+    if isinstance(policy, torch.nn.Module):
+        for t in list(policy.parameters()) + list(policy.buffers()):
+            return t.device
+    return torch.device("cpu")
+
+
 class PolicyAgent:
     """Adapts ``policy.predict_action`` to ``PickAgent.act(obs) -> (N, 5)`` (jaw bits 0/1).
 
-    ``shape_meta`` is the task's (defaults to ``policy.shape_meta``); ``n_obs_steps`` (defaults to
-    ``policy.n_obs_steps`` when it has one) keeps only the last frames of a longer observation.
+    ``shape_meta`` is the task's (defaults to ``policy.shape_meta``); ``device`` defaults to where
+    the policy's weights are; ``n_obs_steps`` (defaults to ``policy.n_obs_steps`` when it has one)
+    keeps only the last frames of a longer observation.
     """
 
     def __init__(self, policy, shape_meta: Mapping[str, Any] | None = None,
-                 device: str | torch.device = "cpu", n_obs_steps: int | None = None):
+                 device: str | torch.device | None = None, n_obs_steps: int | None = None):
         from diffusion_policy.common.obs import obs_to_torch
 
         self._obs_to_torch = obs_to_torch
@@ -32,7 +40,7 @@ class PolicyAgent:
         if self.shape_meta is None:
             raise ValueError("PolicyAgent needs a shape_meta: pass the task's shape_meta or use a "
                              "policy that carries one (policy.shape_meta)")
-        self.device = torch.device(device)
+        self.device = torch.device(device) if device is not None else _policy_device(policy)
         self.n_obs_steps = n_obs_steps if n_obs_steps is not None else getattr(
             policy, "n_obs_steps", None)
         if hasattr(policy, "eval"):

@@ -1,0 +1,311 @@
+"""Scripted demonstrations in the simulated cell, written to a replay-buffer store.
+
+Each attempt runs the scripted expert through the hybrid controller: the pick phase up to the
+stable grasp is recorded (newest obs frame + commanded action per control step, the keys and
+semantics ``demo_real.py`` writes), then the scripted rehang decides success; only successful
+attempts are kept. Workers run episodes in parallel; the parent appends in a fixed order, so the
+same seed gives the same store. Appending to an existing store continues its seeds.
+
+    python -m diffusion_policy.scripts.generate_sim_demos --n 50 -o data/demos/chicken_sim.zarr
+"""
+from __future__ import annotations
+
+import argparse
+import collections
+import datetime as _dt
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Iterator, Sequence
+
+import numpy as np
+
+from diffusion_policy.env.base import RGB_KEYS
+from diffusion_policy.env_runner.sim_runner import (DEFAULT_CELL_FACTORY, DEFAULT_EXEMPLARS,
+                                                    AgentSpec, EpisodePool, EpisodeTask,
+                                                    WorkerSpec)
+
+FLOAT64_KEYS = ("timestamp",)  # everything else low-dim is float32, images uint8
+# exemplar e draws its episodes from seeds seed + e * SEED_BLOCK + j: the exemplars get different
+# carcass poses (more diverse demos); evaluation starts at 100000, beyond every demo block
+SEED_BLOCK = 10_000
+
+
+def split_quota(n: int, exemplars: Sequence[str]) -> dict[str, int]:
+    """``n`` demos over the exemplars as evenly as possible, the first ones getting the extra."""
+    base, extra = divmod(int(n), len(exemplars))
+    return {ex: base + (i < extra) for i, ex in enumerate(exemplars)}
+
+
+def store_dtypes(steps: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """Cast a recorded episode to the store's dtypes: images uint8, timestamp float64, the rest
+    float32."""
+    out = {}
+    for k, v in steps.items():
+        v = np.asarray(v)
+        if k in RGB_KEYS or (v.dtype == np.uint8 and v.ndim == 4):
+            out[k] = v.astype(np.uint8, copy=False)
+        elif k in FLOAT64_KEYS:
+            out[k] = v.astype(np.float64, copy=False)
+        else:
+            out[k] = v.astype(np.float32, copy=False)
+    return out
+
+
+class DemoPlan:
+    """Which (exemplar, seed) to attempt next, deterministic in the order results are consumed.
+
+    Exemplar ``e`` attempts seeds ``start[e], start[e] + 1, ...`` until it has ``quota[e]`` kept
+    demos or ``max_attempts`` attempts. Tasks are handed out exemplar by exemplar (a cell rebuilds
+    its model when the exemplar changes), never more ahead than an exemplar's remaining quota;
+    results are consumed in hand-out order, and a result for an exemplar already full is dropped
+    (not counted), so the kept set does not depend on timing.
+    """
+
+    def __init__(self, quota: dict[str, int], start_seed: dict[str, int], max_attempts: int):
+        self.quota = dict(quota)
+        self.next_seed = dict(start_seed)
+        self.max_attempts = int(max_attempts)
+        self.kept = collections.Counter()
+        self.attempts = collections.Counter()
+        self.issued = collections.Counter()
+        self.since_kept = collections.Counter()  # attempts since the last kept demo
+        self._index = 0
+
+    def wants(self, ex: str) -> bool:
+        return self.kept[ex] < self.quota[ex] and self.attempts[ex] < self.max_attempts
+
+    def _can_issue(self, ex: str) -> bool:
+        # never issue more than the remaining quota ahead per exemplar beyond what could be needed
+        return (self.wants(ex) and self.issued[ex] < self.max_attempts
+                and self.issued[ex] - self.attempts[ex] < max(1, self.quota[ex] - self.kept[ex]))
+
+    def next_task(self) -> EpisodeTask | None:
+        for ex in self.quota:
+            if self._can_issue(ex):
+                task = EpisodeTask(index=self._index, exemplar=ex, seed=self.next_seed[ex],
+                                   record_steps=True)
+                self.next_seed[ex] += 1
+                self.issued[ex] += 1
+                self._index += 1
+                return task
+        return None
+
+    def consume(self, task: EpisodeTask, success: bool) -> str:
+        """``keep``, ``discard`` (a failed attempt, counted) or ``drop`` (not needed, uncounted)."""
+        self.issued[task.exemplar] -= 1
+        if not self.wants(task.exemplar):
+            return "drop"
+        self.attempts[task.exemplar] += 1
+        self.since_kept[task.exemplar] += 1
+        if success:
+            self.kept[task.exemplar] += 1
+            return "keep"
+        return "discard"
+
+    @property
+    def done(self) -> bool:
+        return not any(self.wants(ex) for ex in self.quota)
+
+
+def run_plan(pool: EpisodePool, plan: DemoPlan, window: int) -> Iterator[tuple[EpisodeTask, dict]]:
+    """Keep ``window`` tasks in flight; yield (task, result) in hand-out order."""
+    pending: collections.deque = collections.deque()
+    while True:
+        while len(pending) < window:
+            task = plan.next_task()
+            if task is None:
+                break
+            pending.append((task, pool.submit(task)))
+        if not pending:
+            return
+        task, handle = pending.popleft()
+        yield task, handle.get()
+
+
+def collect_demos(pool, plan: DemoPlan, window: int,
+                  on_discard=None, on_result=None) -> Iterator[tuple[EpisodeTask, dict, int]]:
+    """Yield ``(task, result, attempts)`` for every kept demo in canonical order: exemplar by
+    exemplar, seeds ascending, whatever the window (worker count). A later exemplar's demos wait
+    until every exemplar before it is complete. ``attempts``: tries since the previous kept demo.
+    ``on_discard(task, record)`` is called for each failed attempt, ``on_result`` for each result.
+    """
+    exemplars = list(plan.quota)
+    buffers: dict[str, list] = {ex: [] for ex in exemplars}
+    head = 0
+    try:
+        for task, res in run_plan(pool, plan, window):
+            verdict = plan.consume(task, bool(res["record"].get("success")))
+            if verdict == "keep":
+                buffers[task.exemplar].append((task, res, plan.since_kept[task.exemplar]))
+                plan.since_kept[task.exemplar] = 0
+            elif verdict == "discard" and on_discard is not None:
+                on_discard(task, res["record"])
+            if on_result is not None:
+                on_result(task, verdict)
+            while head < len(exemplars):
+                ex = exemplars[head]
+                while buffers[ex]:
+                    yield buffers[ex].pop(0)
+                if plan.wants(ex):
+                    break
+                head += 1
+            if plan.done:
+                break
+    finally:
+        # interrupted or finished: what was kept is still written, in exemplar order
+        for ex in exemplars[head:]:
+            while buffers[ex]:
+                yield buffers[ex].pop(0)
+
+
+def continue_seeds(rb, exemplars: Sequence[str], seed: int) -> dict[str, int]:
+    """First seed per exemplar: ``seed + e * SEED_BLOCK``, or after the last seed the store
+    recorded for that exemplar (appending continues a store instead of repeating its episodes)."""
+    start = {ex: int(seed) + e * SEED_BLOCK for e, ex in enumerate(exemplars)}
+    for m in rb.episodes_meta:
+        ex = m.get("exemplar")
+        if ex in start:
+            last = m.get("last_attempted_seed", m.get("seed"))
+            if last is not None:
+                start[ex] = max(start[ex], int(last) + 1)
+    return start
+
+
+def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(
+        prog="python -m diffusion_policy.scripts.generate_sim_demos",
+        description="Generate scripted demonstrations in the simulated ChicGrasp cell: the pick "
+                    "phase up to the stable grasp is recorded, the scripted rehang decides success, "
+                    "and only successful demos are kept.")
+    p.add_argument("--n", type=int, default=50, help="demos to add (split evenly over exemplars)")
+    p.add_argument("-o", "--output", default="data/demos/chicken_sim.zarr",
+                   help="replay-buffer store (zarr); an existing store is continued")
+    p.add_argument("--exemplars", default=",".join(DEFAULT_EXEMPLARS),
+                   help="comma-separated carcass exemplars (config names)")
+    p.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1),
+                   help="parallel processes (1 = in this process)")
+    p.add_argument("--seed", type=int, default=0,
+                   help=f"base seed: exemplar e uses seeds seed + e*{SEED_BLOCK}, seed + "
+                        f"e*{SEED_BLOCK} + 1, ...")
+    p.add_argument("--cameras", default=",".join(RGB_KEYS),
+                   help="comma-separated cameras to record ('' or 'none' for low-dim only)")
+    p.add_argument("--image-size", type=int, default=96, help="square image size in pixels")
+    p.add_argument("--style", default=None,
+                   help="scripted-expert style (default: the expert's default teleoperator)")
+    p.add_argument("--max-attempts", type=int, default=None,
+                   help="attempts per exemplar before giving up (default 2 x quota + 10)")
+    p.add_argument("--control-hz", type=float, default=None, help="control rate (cell default)")
+    p.add_argument("--cell-factory", default=DEFAULT_CELL_FACTORY, help=argparse.SUPPRESS)
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    args = p.parse_args(argv)
+    if args.n < 1:
+        p.error("--n must be at least 1")
+    args.exemplars = [e.strip() for e in args.exemplars.split(",") if e.strip()]
+    if not args.exemplars:
+        p.error("--exemplars is empty; give e.g. chi_1,chi_2,chi_3")
+    cams = [c.strip() for c in args.cameras.split(",") if c.strip()]
+    args.cameras = [] if cams in ([], ["none"]) else cams
+    unknown = [c for c in args.cameras if c not in RGB_KEYS]
+    if unknown:
+        p.error(f"--cameras: unknown camera(s) {unknown}; choose from {', '.join(RGB_KEYS)}")
+    if args.image_size < 8:
+        p.error("--image-size must be at least 8")
+    return args
+
+
+def cell_config(args: argparse.Namespace) -> dict:
+    cfg = {"cameras": list(args.cameras), "image_hw": [args.image_size, args.image_size]}
+    if args.control_hz:
+        cfg["control_hz"] = float(args.control_hz)
+    return cfg
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = parse_args(argv)
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    from diffusion_policy.common.replay_buffer import ReplayBuffer, ReplayBufferError
+
+    from diffusion_policy.env_runner.sim_runner import validate_exemplars
+
+    out = Path(args.output)
+    try:
+        validate_exemplars(args.exemplars, args.cell_factory)
+        rb = ReplayBuffer.create_from_path(out, mode="a")
+    except (ReplayBufferError, ValueError, FileNotFoundError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    n_before = rb.n_episodes
+    quota = split_quota(args.n, args.exemplars)
+    max_attempts = args.max_attempts or max(2 * max(quota.values()) + 10, 1)
+    plan = DemoPlan(quota, continue_seeds(rb, args.exemplars, args.seed), max_attempts)
+    spec = WorkerSpec(agent=AgentSpec("scripted", style=args.style), cell_cfg=cell_config(args),
+                      cell_factory=args.cell_factory)
+    failures: dict[str, collections.Counter] = collections.defaultdict(collections.Counter)
+    t0 = time.perf_counter()
+    n_steps_added = 0
+    bar = None
+    if not args.no_progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=args.n, desc="demos", unit="demo", dynamic_ncols=True)
+    window = max(2 * args.workers, 1)
+    interrupted = False
+    try:
+        with EpisodePool(spec, args.workers if args.workers > 1 else 0) as pool:
+            def discarded(task, rec):
+                failures[task.exemplar][rec.get("failure_reason") or "unknown"] += 1
+
+            def progress(task, verdict):
+                if bar is not None:
+                    bar.set_postfix(attempts=sum(plan.attempts.values()),
+                                    failed=sum(sum(c.values()) for c in failures.values()))
+
+            for task, res, attempts in collect_demos(pool, plan, window, discarded, progress):
+                rec = res["record"]
+                steps = store_dtypes(res["steps"])
+                meta = dict(
+                    exemplar=task.exemplar, seed=int(task.seed), success=True,
+                    attempts=int(attempts), last_attempted_seed=int(task.seed),
+                    start_time=rec.get("start_time") or _dt.datetime.now(
+                        _dt.timezone.utc).isoformat(timespec="seconds"),
+                    source="sim_scripted_expert", expert_style=args.style or "expert",
+                    n_pick_steps=int(rec.get("n_pick_steps") or len(steps["action"])),
+                    pick_time_s=rec.get("pick_time_s"), total_time_s=rec.get("total_time_s"),
+                    cameras=list(args.cameras), image_size=args.image_size)
+                rb.add_episode(steps, meta)
+                n_steps_added += len(steps["action"])
+                if bar is not None:
+                    bar.update(1)
+    except KeyboardInterrupt:
+        interrupted = True
+    finally:
+        if bar is not None:
+            bar.close()
+    wall = time.perf_counter() - t0
+    n_added = rb.n_episodes - n_before
+    print(f"\n{'interrupted: ' if interrupted else ''}wrote {n_added} demos "
+          f"({n_steps_added} steps) to {out} (now {rb.n_episodes} episodes, {rb.n_steps} steps)")
+    print(f"{'exemplar':10s} {'kept':>5s} {'attempted':>9s}  failure reasons of the discarded")
+    for ex in args.exemplars:
+        reasons = ", ".join(f"{r} {c}" for r, c in sorted(failures[ex].items())) or "-"
+        print(f"{ex:10s} {plan.kept[ex]:5d} {plan.attempts[ex]:9d}  {reasons}")
+    total_att = sum(plan.attempts.values())
+    print(f"{'total':10s} {sum(plan.kept.values()):5d} {total_att:9d}")
+    rate = n_added / (wall / 60.0) if wall > 0 else float("nan")
+    print(f"wall time {wall:.1f} s, {rate:.1f} demos/min, {total_att / (wall / 60.0):.1f} "
+          f"episodes/min, {args.workers} worker(s), cameras {args.cameras or 'none'} at "
+          f"{args.image_size}x{args.image_size}")
+    short = [ex for ex in args.exemplars if plan.kept[ex] < plan.quota[ex]]
+    if interrupted:
+        return 130
+    if short:
+        print(f"warning: gave up on {short} after {max_attempts} attempts each "
+              "(--max-attempts)", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
