@@ -636,3 +636,69 @@ def test_eval_real_protective_stop_aborts_the_trial_and_logs_it(tmp_path, sim_ce
     (logged,) = read_jsonl(tmp_path / "trials.jsonl")
     assert logged["success"] is False and logged["failure_reason"] == "aborted"
     assert FAULT_PROTECTIVE_STOP in logged["faults"] and logged["flagged"]
+
+
+# ------------------------------------------------------------------------------------------------
+# RealSense camera process against a fake of the pyrealsense2 binding
+# ------------------------------------------------------------------------------------------------
+
+@pytest.fixture
+def fake_realsense(monkeypatch):
+    """Put the pyrealsense2 test fake first on sys.path (spawned camera processes inherit it)."""
+    fakes = str(REPO / "tests" / "fakes")
+    monkeypatch.syspath_prepend(fakes)
+    monkeypatch.setenv("FAKE_RS_SERIALS", "111,222")
+    monkeypatch.delitem(sys.modules, "pyrealsense2", raising=False)
+    yield
+
+
+def test_realsense_process_streams_resized_global_time_frames_and_writes_full_res_video(
+        fake_realsense, tmp_path):
+    from diffusion_policy.env.real.realsense import (CameraConfig, CameraProcess,
+                                                     RealSenseSource, list_realsense_serials)
+
+    assert list_realsense_serials() == ["111", "222"]
+    cfg = CameraConfig(key="left_rgb", serial="222", obs_hw=(64, 64))
+    cam = CameraProcess(cfg, RealSenseSource(cfg)).start()
+    try:
+        video = tmp_path / "left.mp4"
+        cam.start_video(str(video))
+        time.sleep(1.0)
+        cam.stop_video()
+        f = cam.ring.get_last_k(20)
+        assert f["rgb"].shape == (20, 64, 64, 3) and f["rgb"].dtype == np.uint8
+        assert abs(time.time() - f["timestamp"][-1]) < 0.5  # host clock (global time)
+        assert np.median(np.diff(f["timestamp"])) == pytest.approx(1 / 30, abs=0.01)
+        h = cam.health()
+        assert not h["stale"] and h["dropped"] == 0
+    finally:
+        cam.stop()
+    assert _wait_for(video.exists, 5.0)
+    import imageio.v3 as iio
+    assert iio.improps(video).shape[1:3] == (480, 640)  # full resolution
+
+
+def test_realsense_dropped_frames_and_stalls_are_detected(fake_realsense, monkeypatch):
+    from diffusion_policy.env.real.realsense import CameraConfig, CameraProcess, RealSenseSource
+
+    monkeypatch.setenv("FAKE_RS_DROP_EVERY", "5")
+    cfg = CameraConfig(key="right_rgb", serial="111", obs_hw=(32, 32))
+    cam = CameraProcess(cfg, RealSenseSource(cfg)).start()
+    try:
+        time.sleep(1.0)
+        assert cam.health()["dropped"] > 0
+        os.kill(cam.process.pid, signal.SIGSTOP)  # the camera process freezes
+        try:
+            assert _wait_for(lambda: cam.health()["stale"], 3.0)
+        finally:
+            os.kill(cam.process.pid, signal.SIGCONT)
+    finally:
+        cam.stop()
+
+
+def test_realsense_missing_serial_is_one_clear_error(fake_realsense):
+    from diffusion_policy.env.real.realsense import CameraConfig, CameraProcess, RealSenseSource
+
+    cfg = CameraConfig(key="left_rgb", serial="999")
+    with pytest.raises(RuntimeError, match="RealSense 999 not found"):
+        CameraProcess(cfg, RealSenseSource(cfg)).start(timeout_s=20)
