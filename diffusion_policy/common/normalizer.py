@@ -96,7 +96,7 @@ class SingleFieldLinearNormalizer(nn.Module):
                         input_mean=np.full(dim, 0.5), input_std=np.full(dim, 0.5)))
 
     # ---------------------------------------------------------------- apply
-    def _apply(self, x, forward: bool):
+    def _affine(self, x, forward: bool):  # not `_apply`: nn.Module.to() calls _apply(fn)
         if isinstance(x, torch.Tensor):
             scale = self.scale.to(device=x.device)
             offset = self.offset.to(device=x.device)
@@ -118,10 +118,10 @@ class SingleFieldLinearNormalizer(nn.Module):
         return xf * scale + offset if forward else (xf - offset) / scale
 
     def normalize(self, x):
-        return self._apply(x, True)
+        return self._affine(x, True)
 
     def unnormalize(self, x):
-        return self._apply(x, False)
+        return self._affine(x, False)
 
     def forward(self, x):
         return self.normalize(x)
