@@ -76,9 +76,74 @@ class EpisodeRecorder:
         return _store_dtypes({k: np.stack([s[k] for s in steps]) for k in steps[0]})
 
 
+def record_session(cell, teleop, keys_src, rb, cfg, status, preview=None) -> int:
+    """The recording loop on a started cell and started devices; returns episodes saved.
+
+    Runs until ``q``, ``cfg.max_episodes`` saved episodes, or KeyboardInterrupt (propagated).
+    """
+    from diffusion_policy.env.real.keyboard import Command
+
+    saved_here, rec = 0, EpisodeRecorder()
+    obs_keys = [*cell.camera_keys, "robot_joint_pos", "robot_eef_pos", "jaw_state"]
+    box = WorkspaceBox(cell.robot.cfg.workspace_low_m, cell.robot.cfg.workspace_high_m)
+    target = cell.get_obs(1)["robot_eef_pos"][-1].astype(np.float64)
+    dt = cell.control_dt_s
+    pacer = Pacer(dt, spin_s=0.0)
+    quit_, pending = False, []
+    while not quit_:
+        events, pending = pending + keys_src.poll(), []
+        for i, ev in enumerate(events):
+            if ev.command is Command.QUIT:
+                quit_ = True
+                break
+            elif ev.command is Command.START and not rec.active:
+                status.say(f"episode {rb.n_episodes}: homing ...")
+                obs = cell.reset(seed=rb.n_episodes, exemplar=None)
+                target = obs["robot_eef_pos"][-1].astype(np.float64)
+                teleop.reset((0, 0))
+                rec.begin()
+                status.say(f"episode {rb.n_episodes}: recording (s to stop and save)")
+                pending = events[i + 1:]  # keys typed meanwhile: after the first step
+                break
+            elif ev.command is Command.STOP_SAVE and rec.active:
+                saved_here += _save(rb, rec, cfg, status)
+            elif ev.command is Command.DELETE_REQUEST:
+                status.say("delete the last saved episode? y to confirm")
+            elif ev.command is Command.DELETE_CONFIRM and rb.n_episodes:
+                rb.pop_episode()
+                status.say(f"deleted the last episode; {rb.n_episodes} remain")
+            elif ev.command is Command.DELETE_CANCEL:
+                status.say("kept it")
+        if quit_:
+            break
+        cmd = teleop.get()
+        v = cmd.v_xyz_mps if cmd.ok else np.zeros(3)
+        target = box.clamp(target + v * dt)
+        action = np.concatenate([target, np.asarray(cmd.jaws, dtype=np.float64)])
+        t_now = cell.now()
+        cell.exec_actions(action[None], np.array([t_now + dt]))
+        obs = cell.get_obs(1)
+        faults = cell.faults()
+        if rec.active:
+            rec.add(obs, action, obs_keys, t_now)
+            new = faults - rec.faults
+            if new:
+                # stop here: what was recorded before the fault is kept, marked as flagged
+                rec.faults |= new
+                status.say(f"FAULT {', '.join(sorted(new))}: episode flagged and saved")
+                saved_here += _save(rb, rec, cfg, status)
+        if preview is not None:
+            preview.show(obs, cell.camera_keys)
+        status.show(_status_text(rec, rb, obs, action, faults))
+        if cfg.max_episodes is not None and saved_here >= cfg.max_episodes:
+            break
+        pacer.wait()
+    return saved_here
+
+
 def run(cfg: DictConfig) -> int:
     from diffusion_policy.common.replay_buffer import ReplayBuffer
-    from diffusion_policy.env.real.keyboard import KEY_HELP, Command
+    from diffusion_policy.env.real.keyboard import KEY_HELP
     from diffusion_policy.env.real.real_cell import RealCell
 
     sigterm_as_keyboard_interrupt()
@@ -91,63 +156,12 @@ def run(cfg: DictConfig) -> int:
     status.say(KEY_HELP.splitlines()[0])
     cell = RealCell(cell_cfg)
     preview = Preview(cfg.preview)
-    saved_here, rec = 0, EpisodeRecorder()
+    saved_here = 0
     try:
         cell.start()
         keys_src.start()
         teleop.start()
-        obs_keys = [*cell.camera_keys, "robot_joint_pos", "robot_eef_pos", "jaw_state"]
-        box = WorkspaceBox(cell.robot.cfg.workspace_low_m, cell.robot.cfg.workspace_high_m)
-        target = cell.get_obs(1)["robot_eef_pos"][-1].astype(np.float64)
-        dt = cell.control_dt_s
-        pacer = Pacer(dt, spin_s=0.0)
-        quit_, pending = False, []
-        while not quit_:
-            events, pending = pending + keys_src.poll(), []
-            for i, ev in enumerate(events):
-                if ev.command is Command.QUIT:
-                    quit_ = True
-                    break
-                elif ev.command is Command.START and not rec.active:
-                    status.say(f"episode {rb.n_episodes}: homing ...")
-                    obs = cell.reset(seed=rb.n_episodes, exemplar=None)
-                    target = obs["robot_eef_pos"][-1].astype(np.float64)
-                    teleop.reset((0, 0))
-                    rec.begin()
-                    status.say(f"episode {rb.n_episodes}: recording (s to stop and save)")
-                    pending = events[i + 1:]  # keys typed meanwhile: after the first step
-                    break
-                elif ev.command is Command.STOP_SAVE and rec.active:
-                    saved_here += _save(rb, rec, cfg, cell, status)
-                elif ev.command is Command.DELETE_REQUEST:
-                    status.say("delete the last saved episode? y to confirm")
-                elif ev.command is Command.DELETE_CONFIRM and rb.n_episodes:
-                    rb.pop_episode()
-                    status.say(f"deleted the last episode; {rb.n_episodes} remain")
-                elif ev.command is Command.DELETE_CANCEL:
-                    status.say("kept it")
-            if quit_:
-                break
-            cmd = teleop.get()
-            v = cmd.v_xyz_mps if cmd.ok else np.zeros(3)
-            target = box.clamp(target + v * dt)
-            action = np.concatenate([target, np.asarray(cmd.jaws, dtype=np.float64)])
-            t_now = cell.now()
-            cell.exec_actions(action[None], np.array([t_now + dt]))
-            obs = cell.get_obs(1)
-            faults = cell.faults()
-            if rec.active:
-                rec.add(obs, action, obs_keys, t_now)
-                new = faults - rec.faults
-                if new:
-                    rec.faults |= new
-                    status.say(f"FAULT {', '.join(sorted(new))}: episode flagged and saved")
-                    saved_here += _save(rb, rec, cfg, cell, status)
-            preview.show(obs, cell.camera_keys)
-            status.show(_status_text(rec, rb, obs, action, faults))
-            if cfg.max_episodes is not None and saved_here >= cfg.max_episodes:
-                break
-            pacer.wait()
+        saved_here = record_session(cell, teleop, keys_src, rb, cfg, status, preview)
     except KeyboardInterrupt:
         status.say("interrupted: stopping (the unsaved episode is discarded)")
     finally:
@@ -161,7 +175,7 @@ def run(cfg: DictConfig) -> int:
     return 0
 
 
-def _save(rb, rec: EpisodeRecorder, cfg, cell, status) -> int:
+def _save(rb, rec: EpisodeRecorder, cfg, status) -> int:
     faults = sorted(rec.faults)
     start = rec.start_time
     data = rec.finish()

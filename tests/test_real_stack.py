@@ -506,13 +506,16 @@ def test_demo_real_episodes_load_in_the_training_dataset(demo_store):
     assert item["action"].shape == (8, 5)
 
 
-def test_sigterm_stops_every_process_and_keeps_saved_episodes(tmp_path):
+@pytest.mark.parametrize("how", ["sigterm", "ctrl_c"])
+def test_sigterm_or_ctrl_c_stops_every_process_and_keeps_saved_episodes(tmp_path, how):
+    """SIGTERM to the script, or Ctrl-C as a terminal sends it (SIGINT to the process group)."""
     from diffusion_policy.common.replay_buffer import ReplayBuffer
 
     store = tmp_path / "demos.zarr"
     keys = [[0.3, "c"], [2.0, "s"], [2.3, "c"]]  # the second episode is still recording
     proc = subprocess.Popen(_demo_cmd(tmp_path, keys, store), cwd=REPO, env=ENV,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
     try:
         lines = []
         for line in proc.stderr:
@@ -522,7 +525,10 @@ def test_sigterm_stops_every_process_and_keeps_saved_episodes(tmp_path):
         time.sleep(1.0)
         children = _children_of(proc.pid)
         assert len(children) >= 3  # controller, camera, sim hardware (+ resource tracker)
-        proc.send_signal(signal.SIGTERM)
+        if how == "sigterm":
+            proc.send_signal(signal.SIGTERM)
+        else:
+            os.killpg(proc.pid, signal.SIGINT)
         _, rest = proc.communicate(timeout=60)
     finally:
         if proc.poll() is None:
@@ -702,3 +708,63 @@ def test_realsense_missing_serial_is_one_clear_error(fake_realsense):
     cfg = CameraConfig(key="left_rgb", serial="999")
     with pytest.raises(RuntimeError, match="RealSense 999 not found"):
         CameraProcess(cfg, RealSenseSource(cfg)).start(timeout_s=20)
+
+
+def test_demo_recording_flags_the_episode_when_the_jaw_link_is_lost_and_keeps_earlier_ones(
+        sim_cell, tmp_path):
+    """demo_real's recording loop in-process: the cable is pulled during the second episode."""
+    import threading
+
+    from omegaconf import OmegaConf
+
+    sys.path.insert(0, str(REPO))
+    import demo_real
+    from diffusion_policy.common.replay_buffer import ReplayBuffer
+    from diffusion_policy.env.real.keyboard import ScriptedKeys
+    from diffusion_policy.env.real.real_cell import FAULT_SERIAL_LINK
+    from diffusion_policy.env.real.spacemouse import ScriptedTeleop
+    from diffusion_policy.env.real.session import StatusLine
+
+    class Status(StatusLine):
+        def __init__(self):
+            super().__init__()
+            self.said = []
+
+        def say(self, text):
+            self.said.append(text)
+            super().say(text)
+
+    status = Status()
+    pulled = {}
+
+    def pull_during_second_episode():
+        assert _wait_for(lambda: any("episode 1: recording" in m for m in status.said), 60)
+        time.sleep(1.0)
+        pulled["t"] = time.time()
+        sim_cell.sim.pull_jaw_cable()
+
+    rb = ReplayBuffer.create_empty_zarr(tmp_path / "demos.zarr")
+    keys = ScriptedKeys([(0.2, "c"), (1.8, "s"), (2.0, "c"), (30.0, "q")])
+    cfg = OmegaConf.create(dict(exemplar="chi_1", operator="tester", robot="sim",
+                                max_episodes=2, cell=dict(control_hz=10.0)))
+    sim_cell.reset(seed=0)
+    saboteur = threading.Thread(target=pull_during_second_episode, daemon=True)
+    saboteur.start()
+    try:
+        with ScriptedTeleop(TELEOP) as teleop:
+            keys.start()
+            saved = demo_real.record_session(sim_cell, teleop, keys, rb, cfg, status)
+    finally:
+        sim_cell.sim.plug_jaw_cable()
+        saboteur.join(5)
+    assert saved == 2 and rb.n_episodes == 2
+    first, second = rb.episode_meta(0), rb.episode_meta(1)
+    assert FAULT_SERIAL_LINK not in first["faults"]
+    assert second["flagged"] and FAULT_SERIAL_LINK in second["faults"]
+    ep0, ep1 = rb.get_episode(0), rb.get_episode(1)
+    assert len(ep0["action"]) > 5 and np.all(ep0["timestamp"] < pulled["t"])  # intact
+    assert len(ep1["action"]) > 3 and ep1["timestamp"][-1] < pulled["t"] + 2.0  # cut at the fault
+    assert _wait_for(lambda: sim_cell.jaws.state().link_ok, 5.0)
+    from diffusion_policy.env.real.real_cell import FAULT_JAW_WATCHDOG
+    # back on the cable, the board reports that its watchdog took over while the link was down
+    assert _wait_for(lambda: FAULT_JAW_WATCHDOG in sim_cell.faults(), 5.0)
