@@ -13,7 +13,8 @@ import hydra
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
-from diffusion_policy.workspace.train_workspace import TrainWorkspace, user_error_types
+from diffusion_policy.workspace.distributed import LaunchError, make_workspace, prepare_launch_args
+from diffusion_policy.workspace.train_workspace import user_error_types
 
 
 @hydra.main(version_base="1.3", config_path="config", config_name="train_diffusion_unet_image")
@@ -21,11 +22,16 @@ def main(cfg: DictConfig) -> dict:
     OmegaConf.resolve(cfg)  # fixes ${now:...} and friends once, so the checkpoint holds values
     output_dir = HydraConfig.get().runtime.output_dir
     try:
-        return TrainWorkspace(cfg, output_dir=output_dir).run()
+        return make_workspace(cfg, output_dir=output_dir).run()
     except user_error_types() as e:
         print(f"error: {e}", file=sys.stderr, flush=True)
         raise SystemExit(2)
 
 
 if __name__ == "__main__":
+    try:  # under accelerate launch / torchrun: one explicit run dir for every rank
+        sys.argv[1:] = prepare_launch_args(sys.argv[1:])
+    except LaunchError as e:
+        print(f"error: {e}", file=sys.stderr, flush=True)
+        raise SystemExit(2)
     main()

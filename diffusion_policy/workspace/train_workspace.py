@@ -259,6 +259,25 @@ class TrainWorkspace:
         if self.is_main_process:
             print(*args, flush=True)
 
+    # A distributed workspace (workspace/distributed.py) overrides these; one process runs them
+    # as the plain steps they are.
+    def fit_normalizer(self, dataset):
+        return dataset.get_normalizer()
+
+    def forward_loss(self, batch, sync_gradients: bool = True):
+        """One micro-batch's training loss; ``sync_gradients`` is false on accumulation steps
+        whose gradients need no cross-process reduction yet."""
+        return self.model.compute_loss(batch)
+
+    def backward(self, loss: torch.Tensor) -> None:
+        loss.backward()
+
+    def mean_over_processes(self, loss: torch.Tensor) -> float:
+        return float(loss.detach())
+
+    def clip_grad_norm(self, max_norm: float) -> float:
+        return float(torch.nn.utils.clip_grad_norm_(self.model.parameters(), max_norm))
+
     # ------------------------------------------------------------------ builders
     def build_datasets(self):
         dataset = instantiate_node(self.cfg.task.dataset)
@@ -391,15 +410,15 @@ class TrainWorkspace:
             if max_batches is not None and batch_idx >= max_batches:
                 break
             batch = to_device(batch, self.device, non_blocking=True)
-            loss, log = self.model.compute_loss(batch)
-            (loss / accumulate).backward()
-            losses.append(float(loss.detach()))
+            loss, log = self.forward_loss(batch,
+                                          sync_gradients=(batch_idx + 1) % accumulate == 0)
+            self.backward(loss / accumulate)
+            losses.append(self.mean_over_processes(loss))
             if (batch_idx + 1) % accumulate != 0:
                 continue
             grad_norm = None
             if t.grad_clip_norm:
-                grad_norm = float(torch.nn.utils.clip_grad_norm_(self.model.parameters(),
-                                                                 float(t.grad_clip_norm)))
+                grad_norm = self.clip_grad_norm(float(t.grad_clip_norm))
             self.optimizer.step()
             self.optimizer.zero_grad(set_to_none=True)
             self.lr_scheduler.step()
@@ -490,7 +509,7 @@ class TrainWorkspace:
         self.dataloader_generator.manual_seed(int(t.seed))
 
         dataset, val_dataset = self.build_datasets()
-        normalizer = dataset.get_normalizer()
+        normalizer = self.fit_normalizer(dataset)
         self.model = self.build_policy(normalizer)
         self.ema = self.build_ema(self.model)
         train_loader, val_loader = self.build_dataloaders(dataset, val_dataset)
@@ -501,7 +520,8 @@ class TrainWorkspace:
         latest = self.checkpoint_dir / self.LATEST
         if t.resume and latest.exists():
             self.load_training_state(latest)
-            self._json.truncate_after(self.global_step)
+            if self.is_main_process:
+                self._json.truncate_after(self.global_step)
             self.print(f"resumed from {latest} at epoch {self.epoch}, step {self.global_step}")
         elif t.resume:
             self.print(f"training.resume=true but {latest} does not exist: starting a new run")
