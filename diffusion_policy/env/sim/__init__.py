@@ -5,6 +5,9 @@
 import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # offscreen; must precede the first mujoco import
+# Mesa's llvmpipe renders with one thread per core; with one simulator process per core (demo
+# generation, eval) those threads only fight each other: one thread each is 2-3x faster here.
+os.environ.setdefault("LP_NUM_THREADS", "1")
 
 from .carcass import CarcassSpec, list_exemplars, load_exemplar  # noqa: E402
 from .cell import CAMERA_KEYS, ChicGraspSimCell, SimCellConfig, make_sim_cell  # noqa: E402

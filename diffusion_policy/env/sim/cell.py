@@ -16,7 +16,8 @@ physics to each timestamp: a target stamped more than half a period in the past 
 stale action, counted in ``info()["n_stale_actions"]``); one stamped in the future is preceded by
 periods holding the previous target. Positions are clamped to the workspace box and rate limit
 (``WorkspaceBox``), jaw values binarized at 0.5 (``bit`` form: pass 0/1). The tool orientation is
-held top-down. Images are rendered once per control step, only for the requested cameras.
+held top-down. Images are rendered at most once per control step, only for the requested cameras and only for
+steps that ``get_obs`` returns (the rehang costs physics only).
 
 The cell never decides when to grasp or rehang: it only executes targets and keeps score of what
 physically happened (clamps, lift, slip, drop, hang) for ``info()``.
@@ -65,7 +66,7 @@ class SimCellConfig:
     shackle_pos_m: Sequence[float] = (0.35, -0.45, 0.75)  # TCP with the legs in the slots
     shackle_mouth_dir_x: float = 1.0  # slots open towards +x (the table) or -x
     carcass_nominal_xy_m: Sequence[float] = (0.85, 0.0)
-    render_shadows: bool = True
+    render_shadows: bool = False  # shadow maps cost more than the rest of a frame on a CPU renderer
     lift_success_m: float = 0.05
     slip_tolerance_m: float = 0.015  # hock displacement in the jaw allowed during the lift
     settle_s: float = 0.4  # carcass settling after reset, before t = 0
@@ -127,9 +128,10 @@ def make_sim_cell(cfg: "dict | SimCellConfig | None" = None, **overrides) -> "Ch
 class _Renderer:
     """One ``mujoco.Renderer`` per image size, reused; reflections and skybox off."""
 
-    def __init__(self, model, shadows: bool):
+    def __init__(self, model, shadows: bool, msaa_samples: int = 0):
         self.model = model
         self.shadows = shadows
+        self.msaa_samples = msaa_samples
         self._by_hw: dict[tuple[int, int], mujoco.Renderer] = {}
         self.option = mujoco.MjvOption()
         self.option.geomgroup[:] = 0
@@ -142,7 +144,12 @@ class _Renderer:
         if r is None:
             self.model.vis.global_.offwidth = max(self.model.vis.global_.offwidth, hw[1])
             self.model.vis.global_.offheight = max(self.model.vis.global_.offheight, hw[0])
-            r = mujoco.Renderer(self.model, hw[0], hw[1])
+            samples = self.model.vis.quality.offsamples
+            self.model.vis.quality.offsamples = self.msaa_samples  # small learning images need no MSAA
+            try:
+                r = mujoco.Renderer(self.model, hw[0], hw[1])
+            finally:
+                self.model.vis.quality.offsamples = samples
             r.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
             r.scene.flags[mujoco.mjtRndFlag.mjRND_SKYBOX] = 0
             r.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = int(self.shadows)
@@ -180,6 +187,7 @@ class _GraspScore:
         self.hung = False
         self.hang_detail = {}
         self.ref_in_jaw: dict[str, np.ndarray] = {}
+        self.max_tilt_deg = 0.0  # tool axis off vertical while carrying the bird
         self.hock_rest_z: dict[str, float] = {}
 
 
@@ -213,6 +221,7 @@ class ChicGraspSimCell:
         self.model = env.sim.model._model
         self.data = env.sim.data._data
         self._renderer = _Renderer(self.model, cfg.render_shadows)
+        self._scratch = mujoco.MjData(self.model)
         m = self.model
         name = lambda t, n: mujoco.mj_name2id(m, t, n)  # noqa: E731
         OBJ = mujoco.mjtObj
@@ -312,9 +321,11 @@ class ChicGraspSimCell:
 
     def get_obs(self) -> dict[str, np.ndarray]:
         frames = list(self._history)
+        for f in frames:
+            self._render_images(f)
         while len(frames) < self.cfg.n_obs_steps:
             frames.insert(0, frames[0])
-        return {k: np.stack([f[k] for f in frames]) for k in frames[-1]}
+        return {k: np.stack([f[k] for f in frames]) for k in frames[-1] if not k.startswith("_")}
 
     def exec_actions(self, actions: np.ndarray, timestamps: np.ndarray) -> None:
         actions = np.asarray(actions, dtype=np.float64).reshape(-1, 5)
@@ -340,7 +351,7 @@ class ChicGraspSimCell:
         return dict(
             success=reason is None, failure_reason=reason, exemplar=self.exemplar, seed=self._seed,
             max_legs_clamped=s.max_legs_clamped, legs_clamped_at_liftoff=sorted(s.liftoff or []),
-            max_lift_m=s.max_lift_m, slip_m=s.slip_m, released=s.released, hung=s.hung, hang=s.hang_detail,
+            max_lift_m=s.max_lift_m, slip_m=s.slip_m, max_tool_tilt_deg=s.max_tilt_deg, released=s.released, hung=s.hung, hang=s.hang_detail,
             unstable_detail=s.unstable_detail, sim_time_s=self._t, n_control_steps=self._n_steps,
             n_stale_actions=self._n_stale, workspace_clamps=self.box.report.as_dict(),
             carcass_episode=self._episode.to_dict() if self._episode else None,
@@ -515,6 +526,8 @@ class ChicGraspSimCell:
             s.lift_reached = True
             s.slipped = s.slip_m > self.cfg.slip_tolerance_m
         if s.lift_reached and not s.released:
+            tilt = math.degrees(math.acos(float(np.clip(-R[2, 2], -1.0, 1.0))))
+            s.max_tilt_deg = max(s.max_tilt_deg, tilt)
             if not commanded.all():
                 s.released = True
                 s.release_time_s = self._t
@@ -534,8 +547,8 @@ class ChicGraspSimCell:
         for leg in LEG_SIDES:
             off = d.site_xpos[self._grasp_site[leg]] - d.site_xpos[self._slot_site[leg]]
             detail[f"{leg}_hock_from_slot_m"] = [float(v) for v in off]
-            # hock resting on its slot: within the slot's opening and just above the plate
-            ok &= bool(np.linalg.norm(off[:2]) < 0.03 and -0.01 < off[2] < 0.04)
+            # hock resting on its slot plate: inside the channel (it may sit anywhere along it)
+            ok &= bool(abs(off[0]) < 0.05 and abs(off[1]) < 0.02 and -0.005 < off[2] < 0.03)
         v = np.linalg.norm(d.qvel[self._carcass_dadr:self._carcass_dadr + 3])
         detail["carcass_speed_mps"] = float(v)  # a bird still swinging on the shackle is hung
         detail["on_shackle"], detail["gripper_touch"] = bool(on_shackle), bool(gripper_touch)
@@ -563,10 +576,10 @@ class ChicGraspSimCell:
         return r
 
     def _record_frame(self):
+        """Low-dim state now; images lazily (``_render_images``) for frames someone observes, so
+        steps nobody looks at (the rehang, held waits) cost physics only."""
         d, cfg = self.data, self.cfg
         frame = {}
-        for key in cfg.cameras:
-            frame[key] = self._renderer.render(d, CAMERA_KEYS[key], cfg.image_hw)
         frame["robot_joint_pos"] = d.qpos[self._arm_qpos_idx].astype(np.float32)
         frame["robot_eef_pos"] = self._eef_pos_base().astype(np.float32)
         frame["jaw_state"] = self._applied_jaws()
@@ -576,4 +589,23 @@ class ChicGraspSimCell:
             frame["oracle_carcass_pos"] = (d.xpos[self._carcass_body] - self._base).astype(np.float32)
             frame["oracle_carcass_quat"] = d.xquat[self._carcass_body].astype(np.float32)
         frame["timestamp"] = np.float64(self._t)
+        if cfg.cameras:
+            frame["_qpos"] = d.qpos.copy()
+            frame["_live"] = True  # still the current state: render from self.data directly
+            if self._history and "_qpos" in self._history[-1]:
+                self._history[-1]["_live"] = False
         self._history.append(frame)
+
+    def _render_images(self, frame: dict):
+        if "_qpos" not in frame:
+            return
+        if frame["_live"]:
+            data = self.data
+        else:  # an earlier step of the history: pose a scratch copy (kinematics only)
+            data = self._scratch
+            data.qpos[:] = frame["_qpos"]
+            mujoco.mj_kinematics(self.model, data)
+            mujoco.mj_camlight(self.model, data)
+        for key in self.cfg.cameras:
+            frame[key] = self._renderer.render(data, CAMERA_KEYS[key], self.cfg.image_hw)
+        del frame["_qpos"], frame["_live"]

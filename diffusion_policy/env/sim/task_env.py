@@ -9,6 +9,7 @@ top: base z = 0 is the table surface.
 from __future__ import annotations
 
 import os
+import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -214,6 +215,14 @@ class ChicGraspEnv(ManipulationEnv):
         # robosuite derives inertia from group-0 geoms only; ours are visible group-1 primitives that
         # carry their own masses, so count both groups.
         self.model.root.find("compiler").set("inertiagrouprange", "0 1")
+        # robosuite's merge drops an arena's <visual>: a 1024 shadow map (MuJoCo's default is 4096)
+        vis = self.model.root.find("visual")
+        if vis is None:
+            vis = ET.SubElement(self.model.root, "visual")
+        quality = vis.find("quality")
+        if quality is None:
+            quality = ET.SubElement(vis, "quality")
+        quality.set("shadowsize", "1024")
 
     def _setup_references(self):
         super()._setup_references()
