@@ -18,6 +18,7 @@ from __future__ import annotations
 import datetime
 import sys
 import time
+from pathlib import Path
 
 import hydra
 import numpy as np
@@ -102,10 +103,12 @@ def record_session(cell, teleop, keys_src, rb, cfg, status, preview=None) -> int
                 target = obs["robot_eef_pos"][-1].astype(np.float64)
                 teleop.reset((0, 0))
                 rec.begin()
+                _videos(cell, cfg, rb.n_episodes, start=True)
                 status.say(f"episode {rb.n_episodes}: recording (s to stop and save)")
                 pending = events[i + 1:]  # keys typed meanwhile: after the first step
                 break
             elif ev.command is Command.STOP_SAVE and rec.active:
+                _videos(cell, cfg, rb.n_episodes, start=False)
                 saved_here += _save(rb, rec, cfg, status)
             elif ev.command is Command.DELETE_REQUEST:
                 status.say("delete the last saved episode? y to confirm")
@@ -131,6 +134,7 @@ def record_session(cell, teleop, keys_src, rb, cfg, status, preview=None) -> int
                 # stop here: what was recorded before the fault is kept, marked as flagged
                 rec.faults |= new
                 status.say(f"FAULT {', '.join(sorted(new))}: episode flagged and saved")
+                _videos(cell, cfg, rb.n_episodes, start=False)
                 saved_here += _save(rb, rec, cfg, status)
         if preview is not None:
             preview.show(obs, cell.camera_keys)
@@ -173,6 +177,19 @@ def run(cfg: DictConfig) -> int:
     status.say(f"done: {saved_here} episode(s) saved this session; {cfg.output} has "
                f"{rb.n_episodes}")
     return 0
+
+
+def _videos(cell, cfg, index: int, start: bool) -> None:
+    """Full-resolution MP4 per camera per episode (``video=true``), next to the store."""
+    if not cfg.get("video", False):
+        return
+    folder = Path(str(cfg.output) + ".videos")
+    folder.mkdir(parents=True, exist_ok=True)
+    for key, cam in cell.cameras.items():
+        if start:
+            cam.start_video(str(folder / f"episode{index:04d}_{key}.mp4"))
+        else:
+            cam.stop_video()
 
 
 def _save(rb, rec: EpisodeRecorder, cfg, status) -> int:

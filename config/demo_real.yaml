@@ -18,6 +18,7 @@ keyboard:
   kind: auto                  # auto | terminal | display | script
   script: null                # JSON [[t_s, "keys"], ...] for kind=script
 preview: auto                 # auto (only with a display) | off
+video: false                  # full-resolution MP4 per camera per episode, in <output>.videos/
 status_every_s: 0.5
 
 hydra:

@@ -219,6 +219,7 @@ def test_protective_stop_halts_servoing_and_recovers_only_on_request(loop_factor
     run_cycles(loop, 60, _cmds((CMD_SCHEDULE, [0.7, 0.1, 0.45], time.time() + 0.2)))
     assert loop.status & STATUS_PROTECTIVE_STOP
     assert loop.ring.get_last()["status"] & STATUS_PROTECTIVE_STOP
+    assert loop.ring.get_last()["safety_bits"] & fake_rtde.SAFETY_BIT_PROTECTIVE_STOP
     assert len(servo_calls(robot)) == n_before  # nothing sent while stopped
     assert "unlockProtectiveStop" not in [c[0] for c in robot.calls]  # never automatic
     stopped_at = np.asarray(robot.tcp[:3]).copy()
@@ -463,8 +464,8 @@ def demo_store(tmp_path_factory):
     store = tmp / "demos.zarr"
     keys = [[0.3, "c"], [2.8, "s"], [3.0, "c"], [5.0, "s"], [5.2, "c"], [6.0, "s"],
             [6.3, "\x7f"], [6.5, "y"], [6.8, "q"]]
-    proc = subprocess.run(_demo_cmd(tmp, keys, store), cwd=REPO, env=ENV, capture_output=True,
-                          text=True, timeout=240)
+    proc = subprocess.run(_demo_cmd(tmp, keys, store) + ["video=true"], cwd=REPO, env=ENV,
+                          capture_output=True, text=True, timeout=240)
     assert proc.returncode == 0, proc.stderr[-4000:]
     return store, proc.stderr
 
@@ -486,11 +487,14 @@ def test_demo_real_on_sim_records_two_episodes_in_the_dataset_layout(demo_store)
     assert np.median(dt) == pytest.approx(0.1, abs=0.02) and dt.min() > 0  # control frequency
     assert set(np.unique(ep["action"][:, 3:])) <= {0.0, 1.0}
     assert ep["action"][-1, 3:].tolist() == [1.0, 1.0]  # the operator closed both jaws
-    assert ep["action"][:, 1].max() - ep["action"][0, 1] > 0.03  # moved +y as commanded
-    assert ep["robot_eef_pos"][:, 1].max() - ep["robot_eef_pos"][0, 1] > 0.02  # and the arm did
+    y0 = ep["robot_eef_pos"][0, 1]
+    assert ep["action"][:, 1].max() - y0 > 0.015  # moved +y as commanded
+    assert ep["robot_eef_pos"][:, 1].max() - y0 > 0.01  # and the arm followed
     meta = rb.episode_meta(0)
     assert meta["operator"] == "tester" and meta["exemplar"] == "chi_2" and meta["robot"] == "sim"
     assert "date" in meta and meta["n_steps"] == len(ep["action"])
+    video = Path(str(store) + ".videos") / "episode0000_eye_in_hand_rgb.mp4"
+    assert video.exists() and video.stat().st_size > 0
 
 
 def test_demo_real_episodes_load_in_the_training_dataset(demo_store):

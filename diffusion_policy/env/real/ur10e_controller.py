@@ -37,6 +37,9 @@ STATUS_PROTECTIVE_STOP = 1 << 0
 STATUS_WATCHDOG_HOLD = 1 << 1
 STATUS_BACKEND_FAULT = 1 << 2
 STATUS_RECOVERING = 1 << 3
+# UR safety status bits (RTDEReceiveInterface.getSafetyStatusBits)
+SAFETY_PROTECTIVE_STOPPED = 1 << 2
+SAFETY_EMERGENCY_STOPPED = (1 << 5) | (1 << 6) | (1 << 7)  # system / robot / e-stop button
 
 TOP_DOWN_ROTVEC = (math.pi, 0.0, 0.0)
 
@@ -46,7 +49,7 @@ STATE_SPECS = make_specs({
     "servo_target": np.zeros(3), "robot_time_s": 0.0, "timestamp": 0.0, "status": np.int64(0),
     "n_rejected": np.int64(0), "n_step_limited": np.int64(0), "n_box_clamped": np.int64(0),
     "n_stale": np.int64(0), "n_protective_stops": np.int64(0), "n_commands": np.int64(0),
-    "last_waypoint_t": 0.0, "cycle_start_s": 0.0,
+    "safety_bits": np.int64(0), "last_waypoint_t": 0.0, "cycle_start_s": 0.0,
 })
 
 
@@ -245,7 +248,8 @@ class RobotReading:
     joint_pos: np.ndarray
     tcp_pose: np.ndarray
     robot_time_s: float
-    protective_stopped: bool
+    protective_stopped: bool  # protective or emergency stop: the arm will not move
+    safety_bits: int = 0
 
 
 class RobotBackend(Protocol):
@@ -303,10 +307,12 @@ class RTDEBackend:
                                f"{list(cfg.payload_cog_m)})")
 
     def read(self) -> RobotReading:
+        bits = int(self.recv.getSafetyStatusBits())
+        stopped = bool(self.recv.isProtectiveStopped()) or bool(
+            bits & (SAFETY_PROTECTIVE_STOPPED | SAFETY_EMERGENCY_STOPPED))
         return RobotReading(np.asarray(self.recv.getActualQ(), dtype=np.float64),
                             np.asarray(self.recv.getActualTCPPose(), dtype=np.float64),
-                            float(self.recv.getTimestamp()),
-                            bool(self.recv.isProtectiveStopped()))
+                            float(self.recv.getTimestamp()), stopped, bits)
 
     def start_period(self):
         return self.ctrl.initPeriod()
@@ -601,7 +607,8 @@ class ControlLoop:
             "n_step_limited": self.limiter.n_step_limited,
             "n_box_clamped": self.box.report.n_box_clamped, "n_stale": self.n_stale,
             "n_protective_stops": self.n_protective_stops, "n_commands": self.n_commands,
-            "last_waypoint_t": self.last_waypoint_t, "cycle_start_s": now,
+            "safety_bits": reading.safety_bits, "last_waypoint_t": self.last_waypoint_t,
+            "cycle_start_s": now,
         })
 
 
