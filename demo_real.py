@@ -24,7 +24,7 @@ import hydra
 import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
-from diffusion_policy.action import JAWS, POS, WorkspaceBox
+from diffusion_policy.action import WorkspaceBox
 from diffusion_policy.env.real.process_utils import Pacer
 from diffusion_policy.env.real.session import (Preview, StatusLine, open_keys, open_teleop,
                                                sigterm_as_keyboard_interrupt)

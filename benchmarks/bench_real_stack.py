@@ -37,8 +37,13 @@ def main(argv=None) -> dict:
     p.add_argument("--inference-ms", type=float, default=0.0, help="emulated policy latency")
     p.add_argument("--cameras", default="eye_in_hand_rgb",
                    help="comma-separated camera keys rendered by the sim (default: eye_in_hand_rgb)")
+    p.add_argument("--controller-only", action="store_true",
+                   help="just the servo loop on the ur_rtde fake (no sim, cameras or jaws): "
+                        "what the controller process itself achieves on this host")
     p.add_argument("--json", default=None, help="also write the figures to this JSON file")
     args = p.parse_args(argv)
+    if args.controller_only:
+        return controller_only(args)
 
     from tqdm import tqdm
 
@@ -110,6 +115,44 @@ def main(argv=None) -> dict:
     ok_jit = res["period_err_p99_ms"] < 2.0
     print(f"  targets (idle machine): mean rate within 1 % -> {'met' if ok_rate else 'NOT met'}; "
           f"p99 period error < 2 ms -> {'met' if ok_jit else 'NOT met'}")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(res, f, indent=2)
+    return res
+
+
+def controller_only(args) -> dict:
+    """Servo rate and period error of the controller process alone (fake ur_rtde backend)."""
+    from diffusion_policy.env.real.ur10e_controller import RobotConfig, UR10eController
+
+    cfg = RobotConfig(backend="fake_rtde", ip="bench", frequency_hz=args.freq)
+    with UR10eController(cfg) as robot:
+        ring = robot.state_ring
+        since, chunks = ring.count, []
+        home = robot.get_state()["robot_eef_pos"].copy()
+        t_end = time.time() + args.seconds
+        k = 0
+        while time.time() < t_end:
+            k += 1
+            robot.schedule_waypoint(home + [0, 0.05 * np.sin(0.05 * k), 0], time.time() + 0.1)
+            got, since = ring.get_all_since(since)
+            chunks.append(got)
+            time.sleep(0.1)
+        chunks.append(ring.get_all_since(since)[0])
+    cyc = np.concatenate([c["cycle_start_s"] for c in chunks])
+    period = np.diff(cyc)
+    err = np.abs(period - 1.0 / args.freq)
+    res = dict(command=f"python benchmarks/bench_real_stack.py --controller-only --seconds "
+                       f"{args.seconds:g} --freq {args.freq:g}",
+               cpu_count=os.cpu_count(), load_avg_1min=os.getloadavg()[0],
+               servo_target_hz=args.freq, servo_cycles=int(len(cyc)),
+               servo_mean_hz=float(1.0 / period.mean()),
+               servo_rate_error_pct=float(100 * (1.0 / period.mean() - args.freq) / args.freq),
+               period_err_p50_ms=1e3 * pct(err, 50), period_err_p99_ms=1e3 * pct(err, 99),
+               period_err_max_ms=1e3 * float(err.max()))
+    print("\nUR10e controller process alone (ur_rtde fake: initPeriod/waitPeriod pacing)")
+    for key, v in res.items():
+        print(f"  {key:24s} {v:.3f}" if isinstance(v, float) else f"  {key:24s} {v}")
     if args.json:
         with open(args.json, "w") as f:
             json.dump(res, f, indent=2)

@@ -15,8 +15,8 @@ from diffusion_policy.common.shm_ring import SharedRing
 from diffusion_policy.env.real import fake_rtde
 from diffusion_policy.env.real.ur10e_controller import (
     CMD_HOLD, CMD_KEEPALIVE, CMD_RECOVER, CMD_SCHEDULE, STATE_SPECS, STATUS_PROTECTIVE_STOP,
-    STATUS_WATCHDOG_HOLD, ControlLoop, MotionLimiter, RobotConfig, UR10eController,
-    WaypointInterpolator, make_backend)
+    STATUS_WATCHDOG_HOLD, ControlLoop, RobotConfig, UR10eController, WaypointInterpolator,
+    make_backend)
 
 START = (0.55, 0.0, 0.45)
 
@@ -209,6 +209,18 @@ def test_watchdog_holds_when_commands_stop_arriving(loop_factory):
     assert np.linalg.norm(path[-1] - path[-10]) < 1e-6  # it stopped
     run_cycles(loop, 2)
     assert not loop.status & STATUS_WATCHDOG_HOLD
+
+
+def test_hold_command_brakes_to_a_stop_within_the_acceleration_limit(loop_factory):
+    loop, _ = loop_factory(max_speed_mps=0.25, max_accel_mps2=1.0)
+    far = np.array([0.55, 0.35, 0.45])
+    moving = run_cycles(loop, 120, _cmds((CMD_SCHEDULE, far, time.time() + 1.5)))
+    v = np.linalg.norm(moving[-1] - moving[-2]) / 0.004
+    assert v > 0.05
+    path = run_cycles(loop, 150, _cmds((CMD_HOLD, [0, 0, 0], 0.0)))
+    travelled = np.linalg.norm(path[-1] - moving[-1])
+    assert travelled <= v * v / (2 * 1.0) + 1e-3  # braking distance, no further
+    assert np.linalg.norm(path[-1] - path[-20]) < 1e-6 and np.linalg.norm(path[-1] - far) > 0.1
 
 
 def test_protective_stop_halts_servoing_and_recovers_only_on_request(loop_factory):

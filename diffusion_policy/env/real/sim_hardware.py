@@ -21,8 +21,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from diffusion_policy.common.shm_ring import (RingHandle, SharedCommandQueue, SharedRing,
-                                              make_specs)
+from diffusion_policy.common.shm_ring import SharedCommandQueue, SharedRing, make_specs
 from diffusion_policy.env.real.process_utils import ParentWatch, StopOnSignal, die_with_parent
 from diffusion_policy.env.real.ur10e_controller import (SIM_STATE_SPECS, SIM_TARGET_SPECS,
                                                         SimRobotLink)
