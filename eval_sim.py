@@ -49,6 +49,8 @@ def parse_args(argv=None) -> argparse.Namespace:
                         f"none for the scripted expert); from {', '.join(RGB_KEYS)}")
     p.add_argument("--image-size", type=int, default=None,
                    help="square camera size (default: the policy's shape_meta, else 96)")
+    p.add_argument("--max-pick-time", type=float, default=None, metavar="S",
+                   help="pick-phase budget in cell seconds before 'timeout' (controller default 30)")
     p.add_argument("--timelines", type=int, default=2,
                    help="episodes per exemplar drawn in the jaw-state timeline figure")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -100,6 +102,14 @@ def main(argv=None) -> int:
         device = "cuda" if torch.cuda.is_available() else "cpu"
     target = args.checkpoint if args.checkpoint else args.policy
     cell_cfg = {}
+    if args.checkpoint:
+        from diffusion_policy.env_runner.sim_runner import checkpoint_task_info
+
+        try:  # the cell settings of the training run's rollouts, under the CLI's overrides
+            cell_cfg.update(checkpoint_task_info(args.checkpoint)["cell"])
+        except Exception as e:  # noqa: BLE001 - one line, whatever the reader raised
+            print(f"error: {args.checkpoint}: cannot read the checkpoint ({e})", file=sys.stderr)
+            return 2
     if args.cameras is not None:
         cell_cfg["cameras"] = args.cameras
     elif args.policy is not None:
@@ -110,6 +120,8 @@ def main(argv=None) -> int:
                        seed=args.seed, n_workers=args.workers, n_videos=args.video,
                        device=device, n_timelines=args.timelines,
                        progress=not args.no_progress, method_name=args.name,
+                       controller=({"max_pick_time_s": args.max_pick_time}
+                                   if args.max_pick_time else None),
                        **({"cell_factory": args.cell_factory} if args.cell_factory else {}))
     try:
         agent = runner.agent_spec(target)
@@ -121,7 +133,7 @@ def main(argv=None) -> int:
     try:
         from diffusion_policy.env_runner.sim_runner import validate_exemplars
 
-        validate_exemplars(runner.exemplars, runner.cell_factory, runner.cell_cfg)
+        validate_exemplars(runner.exemplars, runner.cell_factory, runner.cell_config_for(agent))
     except (FileNotFoundError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

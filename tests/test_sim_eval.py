@@ -302,6 +302,16 @@ def test_runner_run_gives_training_metrics_and_a_video(tmp_path):
     assert "run_0001" in again["test/video"]
 
 
+@pytest.mark.timeout(180)
+def test_worker_that_cannot_build_its_cell_fails_instead_of_hanging(tmp_path):
+    from diffusion_policy.env_runner.sim_runner import AgentSpec
+    from kinematic_fake_cell import FakeCellOracleAgent
+
+    runner = _fake_runner(tmp_path, n_workers=2, cell={"cameras": ["top_rgb"]})
+    with pytest.raises(RuntimeError, match="failed to start: ValueError: fake cell: unknown camera"):
+        runner.evaluate(AgentSpec("agent", agent=FakeCellOracleAgent()))
+
+
 def test_bad_exemplar_and_agent_are_one_clear_error(tmp_path):
     from diffusion_policy.env_runner.sim_runner import SimRunner
 
@@ -312,6 +322,9 @@ def test_bad_exemplar_and_agent_are_one_clear_error(tmp_path):
         runner.agent_spec("scripted:wild")
     with pytest.raises(FileNotFoundError, match="does not exist"):
         runner.agent_spec(str(tmp_path / "missing.ckpt"))
+    bad_cell = SimRunner(cell={"image_hw": [4, 4]}, n_episodes_per_exemplar=1, progress=False)
+    with pytest.raises(ValueError, match="image_hw"):
+        bad_cell.evaluate("scripted")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -406,3 +419,58 @@ def test_cli_bad_input_is_one_line(tmp_path):
         h = subprocess.run([sys.executable, *cmd, "--help"], capture_output=True, text=True,
                            cwd=REPO)
         assert h.returncode == 0 and "usage" in h.stdout
+
+
+def test_eval_sim_checkpoint_loads_in_workers(tmp_path):
+    """A real (tiny, untrained) diffusion-policy checkpoint through eval_sim.py --checkpoint, on
+    the kinematic fake so the untrained policy's timeouts stay short."""
+    from diffusion_policy.common.checkpoint import save_checkpoint
+    from diffusion_policy.common.normalizer import LinearNormalizer
+    from diffusion_policy.policy.diffusion_unet import DiffusionUnetPolicy
+
+    shape_meta = {"obs": {"robot_eef_pos": {"shape": [3], "type": "low_dim"},
+                          "jaw_state": {"shape": [2], "type": "low_dim"},
+                          "oracle_left_leg_pos": {"shape": [3], "type": "low_dim"},
+                          "oracle_right_leg_pos": {"shape": [3], "type": "low_dim"}},
+                  "action": {"shape": [5]}}
+    policy_cfg = dict(_target_="diffusion_policy.policy.diffusion_unet.DiffusionUnetPolicy",
+                      shape_meta=shape_meta, horizon=8, n_obs_steps=2, n_action_steps=4,
+                      num_inference_steps=2, down_dims=[16, 32], diffusion_step_embed_dim=16,
+                      crop_shape=None)
+    policy = DiffusionUnetPolicy(**{k: v for k, v in policy_cfg.items() if k != "_target_"})
+    g = torch.Generator().manual_seed(0)
+    data = {k: torch.randn(64, v["shape"][0], generator=g) * 0.1 + 0.5
+            for k, v in shape_meta["obs"].items()}
+    data["action"] = torch.cat([torch.rand(64, 3, generator=g), torch.randint(0, 2, (64, 2),
+                                                                              generator=g)], 1)
+    normalizer = LinearNormalizer()
+    normalizer.fit(data, fixed_ranges={"action": {3: (0, 1), 4: (0, 1)}})
+    policy.set_normalizer(normalizer)
+    ckpt = save_checkpoint(tmp_path / "tiny.ckpt", model_state=policy.state_dict(),
+                           config={"policy": policy_cfg, "n_obs_steps": 2})
+    out_dir = tmp_path / "eval"
+    env = {**os.environ, "PYTHONPATH": str(REPO / "tests")}
+    proc = subprocess.run(
+        [sys.executable, "eval_sim.py", "--checkpoint", str(ckpt), "--n", "2", "--exemplars",
+         "chi_1", "--workers", "1", "--max-pick-time", "1.0", "--device", "cpu",
+         "--cell-factory", FAKE_FACTORY, "-o", str(out_dir), "--no-progress"],
+        capture_output=True, text=True, cwd=REPO, env=env, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "tiny" in proc.stdout and "chi_1" in proc.stdout
+    res = json.loads((out_dir / "results.json").read_text())
+    assert [e["method"] for e in res["episodes"]] == ["tiny", "tiny"]
+    assert res["metadata"]["cell"]["cameras"] == []  # a low-dim policy renders no camera
+    for e in res["episodes"]:
+        assert e["n_pick_steps"] >= 1 and (e["success"] or e["failure_reason"])
+    # the in-training path: a live Policy object shipped to two worker processes
+    from diffusion_policy.env_runner.sim_runner import SimRunner
+
+    runner = SimRunner(cell={}, exemplars=["chi_1", "chi_2"], n_episodes_per_exemplar=1,
+                       n_workers=2, cell_factory=FAKE_FACTORY, progress=False,
+                       shape_meta=shape_meta, n_obs_steps=2, controller={"max_pick_time_s": 0.5})
+    before = {k: v.clone() for k, v in policy.state_dict().items()}
+    metrics = runner.run(policy)
+    assert metrics["test/n_episodes"] == 2 and 0.0 <= metrics["test/success_rate"] <= 1.0
+    assert set(metrics) >= {"test/success_rate/chi_1", "test/success_rate/chi_2",
+                            "test/mean_pick_time_s"}
+    assert all(torch.equal(before[k], v) for k, v in policy.state_dict().items())

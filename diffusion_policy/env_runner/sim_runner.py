@@ -105,7 +105,7 @@ def build_agent(spec: AgentSpec, cell=None, seed: int | None = None):
         from diffusion_policy.common.checkpoint import load_policy
 
         policy = load_policy(spec.path, spec.device)
-        shape_meta = spec.shape_meta or checkpoint_io_meta(spec.path)[0]
+        shape_meta = spec.shape_meta or checkpoint_task_info(spec.path)["shape_meta"]
         return PolicyAgent(policy, shape_meta, spec.device, spec.n_obs_steps)
     if spec.kind == "policy":
         # device None: wherever the policy's weights are (a training run's EMA model on CUDA)
@@ -115,11 +115,15 @@ def build_agent(spec: AgentSpec, cell=None, seed: int | None = None):
 
 def validate_exemplars(exemplars: Sequence[str], cell_factory: str = DEFAULT_CELL_FACTORY,
                        cell_cfg: Mapping[str, Any] | None = None) -> None:
-    """Fail early (one line naming the exemplar and the valid ones) before any worker starts."""
+    """Fail early, before any worker starts, with the cell's one-line error: an unknown exemplar
+    or a bad cell-config key (only the simulated cell is checked; other factories check
+    themselves when built)."""
     if cell_factory != DEFAULT_CELL_FACTORY:
-        return  # another cell knows its own exemplars
+        return
+    from diffusion_policy.env.sim import SimCellConfig
     from diffusion_policy.env.sim.carcass import load_exemplar
 
+    SimCellConfig.from_dict(dict(cell_cfg or {}))
     for ex in exemplars:
         load_exemplar(ex, (cell_cfg or {}).get("carcass_dir"))
 
@@ -136,9 +140,10 @@ def _check_style(style: str | None) -> None:
                          f"{', '.join(expert_styles())}")
 
 
-def checkpoint_io_meta(path: str) -> tuple[dict, int | None]:
-    """``(shape_meta, n_obs_steps)`` a checkpoint was trained with (policy node, else top level /
-    task node)."""
+def checkpoint_task_info(path: str) -> dict:
+    """What a checkpoint was trained with: ``shape_meta`` (policy node, else task node),
+    ``n_obs_steps`` and ``cell`` (the task's ``env_runner.cell``, so evaluation uses the same
+    cell settings as the in-training rollouts; empty when the task had none)."""
     from diffusion_policy.common.checkpoint import read_checkpoint
 
     cfg = _plain(read_checkpoint(path, device="cpu", with_state=False).config)
@@ -148,7 +153,9 @@ def checkpoint_io_meta(path: str) -> tuple[dict, int | None]:
         raise ValueError(f"{path}: its config has no policy.shape_meta or task.shape_meta; it was "
                          "not written by train.py with a task config")
     n_obs = policy.get("n_obs_steps", cfg.get("n_obs_steps"))
-    return shape_meta, (int(n_obs) if n_obs is not None else None)
+    runner = task.get("env_runner") or {}
+    return dict(shape_meta=shape_meta, n_obs_steps=int(n_obs) if n_obs is not None else None,
+                cell=dict(runner.get("cell") or {}) if isinstance(runner, Mapping) else {})
 
 
 def _plain(x):
@@ -279,22 +286,26 @@ def write_mp4(path: str | os.PathLike, frames: Sequence[np.ndarray], fps: float)
 
 
 _WORKER: EpisodeWorker | None = None
+_WORKER_ERROR: str | None = None
 
 
 def _init_worker(spec: WorkerSpec) -> None:
-    global _WORKER
+    # An exception escaping a Pool initializer makes multiprocessing respawn the worker forever;
+    # keep the error and report it from the first task instead.
+    global _WORKER, _WORKER_ERROR
     os.environ.setdefault("MUJOCO_GL", "egl")
     try:
         import torch
 
         torch.set_num_threads(max(1, int(spec.torch_threads)))
-    except ImportError:  # pragma: no cover
-        pass
-    _WORKER = EpisodeWorker(spec)
+        _WORKER = EpisodeWorker(spec)
+    except Exception as e:  # noqa: BLE001 - reported to the parent with its type and message
+        _WORKER_ERROR = f"{type(e).__name__}: {e}"
 
 
 def _run_task(task: EpisodeTask) -> dict:
-    assert _WORKER is not None, "worker not initialised"
+    if _WORKER is None:
+        raise RuntimeError(f"episode worker failed to start: {_WORKER_ERROR}")
     return _WORKER.run(task)
 
 
@@ -503,9 +514,9 @@ class SimRunner:
         else:
             spec = AgentSpec("policy", policy=policy, device=None)
         if spec.kind == "checkpoint" and (spec.shape_meta is None or spec.n_obs_steps is None):
-            sm, n_obs = checkpoint_io_meta(spec.path)
-            spec.shape_meta = spec.shape_meta or self.shape_meta or sm
-            spec.n_obs_steps = spec.n_obs_steps or self.n_obs_steps or n_obs
+            info = checkpoint_task_info(spec.path)
+            spec.shape_meta = spec.shape_meta or self.shape_meta or info["shape_meta"]
+            spec.n_obs_steps = spec.n_obs_steps or self.n_obs_steps or info["n_obs_steps"]
         if spec.kind == "policy":
             spec.shape_meta = spec.shape_meta or self.shape_meta or _plain(
                 getattr(spec.policy, "shape_meta", None))
@@ -541,7 +552,7 @@ class SimRunner:
         """Run every task; returns ``rows`` (report rows), ``records`` (full episode dicts),
         ``timelines``, ``videos``, ``method``, ``wall_time_s``."""
         agent = self.agent_spec(policy)
-        validate_exemplars(self.exemplars, self.cell_factory, self.cell_cfg)
+        validate_exemplars(self.exemplars, self.cell_factory, self.cell_config_for(agent))
         method = method or self.method_name or agent.method_name
         vdir = Path(video_dir) if video_dir is not None else (
             self.output_dir / "videos" if self.output_dir and self.n_videos > 0 else None)

@@ -231,7 +231,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     out = Path(args.output)
     try:
-        validate_exemplars(args.exemplars, args.cell_factory)
+        validate_exemplars(args.exemplars, args.cell_factory, cell_config(args))
         rb = ReplayBuffer.create_from_path(out, mode="a")
     except (ReplayBufferError, ValueError, FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)
