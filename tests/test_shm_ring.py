@@ -91,6 +91,11 @@ def test_empty_ring_and_bad_arguments_fail_clearly():
         ring.get_last_k(8)
     with pytest.raises(KeyError, match="missing fields"):
         ring.put({"index": 1})
+    ring.put({"index": 3, "block": np.ones((64, 64), np.float32), "timestamp": 1.0})
+    only = ring.get_last_k(1, fields=("index",))
+    assert list(only) == ["index"] and only["index"].tolist() == [3]
+    with pytest.raises(KeyError, match="no field"):
+        ring.get_last_k(1, fields=("nope",))
     with pytest.raises(ValueError, match="ahead of the writer"):
         ring.get_all_since(5)
     ring.close()

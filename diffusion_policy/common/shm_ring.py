@@ -132,9 +132,10 @@ class _SharedBlock:
         for name, arr in self._arrays.items():
             arr[slot] = record[name]
 
-    def _copy(self, indices: np.ndarray) -> dict[str, np.ndarray]:
+    def _copy(self, indices: np.ndarray, fields=None) -> dict[str, np.ndarray]:
         slots = indices % self.capacity
-        return {name: arr[slots] for name, arr in self._arrays.items()}  # fancy index = copy
+        names = self._arrays if fields is None else fields
+        return {name: self._arrays[name][slots] for name in names}  # fancy index = copy
 
     def close(self) -> None:
         """Drop this process's mapping; the owner also frees the segment."""
@@ -181,9 +182,9 @@ class SharedRing(_SharedBlock):
         self._header[_W_WRITE] = c + 1
         return c
 
-    def _read(self, start: int, end: int) -> dict[str, np.ndarray]:
+    def _read(self, start: int, end: int, fields=None) -> dict[str, np.ndarray]:
         idx = np.arange(start, end, dtype=np.int64)
-        data = self._copy(idx)
+        data = self._copy(idx, fields)
         after = int(self._header[_W_WRITE])
         # slot of index i is reused by index i + capacity; the writer may be storing index `after`
         oldest_valid = after - self.capacity + 1
@@ -192,8 +193,13 @@ class SharedRing(_SharedBlock):
                               f"{oldest_valid}", n_lost=oldest_valid - start)
         return data
 
-    def get_last_k(self, k: int, retries: int = 3) -> dict[str, np.ndarray]:
-        """Copies of the newest ``min(k, count)`` records, oldest first. Raises when empty."""
+    def get_last_k(self, k: int, retries: int = 3, fields=None) -> dict[str, np.ndarray]:
+        """Copies of the newest ``min(k, count)`` records, oldest first (only ``fields`` when
+        given: e.g. timestamps without the images). Raises when empty."""
+        if fields is not None:
+            unknown = [f for f in fields if f not in self._arrays]
+            if unknown:
+                raise KeyError(f"ring has no field(s) {unknown}; fields are {list(self._arrays)}")
         if not 1 <= k < self.capacity:
             raise ValueError(f"get_last_k needs 1 <= k < capacity ({self.capacity}), got {k}")
         for attempt in range(retries + 1):
@@ -201,7 +207,7 @@ class SharedRing(_SharedBlock):
             if end == 0:
                 raise LookupError("shared ring is empty: its writer has not produced a record yet")
             try:
-                return self._read(max(0, end - k), end)
+                return self._read(max(0, end - k), end, fields)
             except RingOverrun:
                 if attempt == retries:
                     raise

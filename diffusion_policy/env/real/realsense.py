@@ -261,7 +261,8 @@ class CameraProcess:
         now_s = time.time() if now_s is None else now_s
         if self.ring.count == 0:
             return {"age_s": float("inf"), "stale": True, "dropped": 0}
-        f = self.ring.get_last_k(min(window, self.ring.capacity - 1))
+        f = self.ring.get_last_k(min(window, self.ring.capacity - 1),
+                                 fields=("timestamp", "frame_index"))
         age = now_s - float(f["timestamp"][-1])
         gaps = np.diff(f["frame_index"])
         dropped = int(np.sum(np.maximum(gaps - 1, 0)))
