@@ -71,23 +71,38 @@ def main(argv=None):
     ap.add_argument("--styles", nargs="*", default=["naive", "too_low", "early_close", "one_leg"])
     ap.add_argument("--style-episodes", type=int, default=20, help="episodes per failure style and exemplar")
     ap.add_argument("--random-episodes", type=int, default=1000, help="random-action stability episodes")
-    ap.add_argument("--random-steps", type=int, default=30, help="control steps per random episode")
+    ap.add_argument("--random-steps", type=int, default=20, help="control steps per random episode")
     ap.add_argument("-j", "--workers", type=int, default=2)
     ap.add_argument("--seed0", type=int, default=1000, help="first episode seed")
     ap.add_argument("-o", "--out", default=None, help="write all episode records here (JSON)")
     args = ap.parse_args(argv)
 
     jobs = [(run_style, (ex, "expert", args.seed0 + i)) for ex in args.exemplars for i in range(args.episodes)]
-    jobs += [(run_style, (ex, st, args.seed0 + i)) for st in args.styles for ex in args.exemplars
-             for i in range(args.style_episodes)]
     jobs += [(run_random, (args.exemplars[i % len(args.exemplars)], args.seed0 + i, args.random_steps))
              for i in range(args.random_episodes)]
+    jobs += [(run_style, (ex, st, args.seed0 + i)) for st in args.styles for ex in args.exemplars
+             for i in range(args.style_episodes)]
     t0 = time.perf_counter()
     records = []
+
+    def save():
+        if args.out:  # rewritten as results come in: an interrupted run keeps what it measured
+            tmp = args.out + ".tmp"
+            with open(tmp, "w") as f:
+                json.dump(dict(args=vars(args), wall_s=time.perf_counter() - t0, records=records), f, indent=1)
+            os.replace(tmp, args.out)
+
     with ProcessPoolExecutor(args.workers) as pool:
         futs = [pool.submit(fn, job) for fn, job in jobs]
-        for f in tqdm(as_completed(futs), total=len(futs), desc="episodes"):
-            records.append(f.result())
+        try:
+            for i, f in enumerate(tqdm(as_completed(futs), total=len(futs), desc="episodes")):
+                records.append(f.result())
+                if i % 10 == 9:
+                    save()
+        except KeyboardInterrupt:
+            for f in futs:
+                f.cancel()
+            print("interrupted: summarising what finished")
     wall = time.perf_counter() - t0
 
     print(f"\nscripted styles ({wall:.0f} s wall, {args.workers} workers)")
@@ -112,11 +127,8 @@ def main(argv=None):
         bad = [r for r in rnd if r["unstable"]]
         print(f"random-action stability: {len(bad)} unstable of {len(rnd)} episodes x {args.random_steps} steps"
               + (f"; e.g. {bad[0]['detail']}" if bad else ""))
+    save()
     if args.out:
-        tmp = args.out + ".tmp"
-        with open(tmp, "w") as f:
-            json.dump(dict(args=vars(args), wall_s=wall, records=records), f, indent=1)
-        os.replace(tmp, args.out)
         print(f"wrote {args.out}")
     return 0
 

@@ -32,7 +32,7 @@ from ..env.base import Cell, PickAgent
 class HybridConfig:
     max_pick_time_s: float = 30.0  # pick phase budget (cell clock); then "timeout"
     stable_k: int = 3  # both jaws closed this many consecutive steps -> rehang
-    settle_s: float = 2.0  # after the rehang, before reading the cell's verdict
+    settle_s: float = 1.5  # after the rehang, before reading the cell's verdict
     rehang: RehangConfig | None = None  # None: the cell's ``rehang_config`` if it has one, else defaults
     video_camera: str | None = None  # record frames of this camera (cells with ``render_frame``)
     video_hw: Sequence[int] = (240, 320)

@@ -6,8 +6,10 @@ right leg, close it, shift to align the LEFT jaw on the left leg, close it (stag
 Seeded human-like variation per episode: speed, approach height and path bow, pauses, reaction
 delay, alignment tolerance, small target corrections. Failure styles for the realism figures
 (physics decides what becomes of them): ``naive`` (both jaws at once at a fixed height from the
-first view), ``too_low`` (grasp target below the ideal height), ``early_close`` (both jaws closed
-before reaching the legs), ``one_leg`` (only one jaw over a leg). Usage::
+first view), ``too_low`` (the paper's observed failure: the grasp lands below the ideal point on
+the leg, i.e. ``too_low_m`` from the hock towards the body, on the thick drumstick the shackle slot
+cannot take), ``early_close`` (both jaws closed before reaching the legs), ``one_leg`` (only one
+jaw over a leg). Usage::
 
     from diffusion_policy.control.scripted_expert import ScriptedExpert
     agent = ScriptedExpert(style="expert", seed=4)      # act(obs) -> (1, 5) jaw bits 0/1
@@ -42,7 +44,7 @@ class ExpertParams:
 
 class ScriptedExpert:
     def __init__(self, style: str = "expert", seed: int | None = None, control_dt_s: float = 0.1,
-                 jaw_half_spacing_m: float = JAW_HALF_SPACING_M, too_low_m: float = 0.02,
+                 jaw_half_spacing_m: float = JAW_HALF_SPACING_M, too_low_m: float = 0.035,
                  naive_height_m: float = 0.03):
         if style not in STYLES:
             raise ValueError(f"unknown scripted expert style {style!r}; use one of {', '.join(STYLES)}")
@@ -87,8 +89,10 @@ class ScriptedExpert:
         if self.style == "naive":  # the first view only, both jaws together, fixed height
             left, right = self.first_view
         grasp_z = max(left[2], right[2]) + self.p.grasp_dz_m
-        if self.style == "too_low":
-            grasp_z -= self.too_low_m
+        if self.style == "too_low":  # along the legs, towards the body (legs point along -x)
+            heading = self._heading(obs)
+            left = left + self.too_low_m * heading
+            right = right + self.too_low_m * heading
         elif self.style == "naive":
             grasp_z = self.naive_height_m
         # where the TCP must be for the right jaw on the right leg / the left jaw on the left leg
@@ -166,6 +170,13 @@ class ScriptedExpert:
         return self._out()
 
     # ------------------------------------------------------------------------------------------
+    @staticmethod
+    def _heading(obs) -> np.ndarray:
+        """Unit vector from the hocks towards the body (the carcass frame's +x, in the base frame)."""
+        q = np.asarray(obs.get("oracle_carcass_quat", [[1, 0, 0, 0]]), dtype=np.float64).reshape(-1, 4)[-1]
+        w, x, y, z = q / np.linalg.norm(q)
+        return np.array([1 - 2 * (y * y + z * z), 2 * (x * y + z * w), 0.0])
+
     def _jitter(self) -> np.ndarray:
         j = self.rng.normal(0.0, self.p.jitter_m, 3)
         j[2] *= 0.3

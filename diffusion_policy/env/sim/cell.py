@@ -10,11 +10,12 @@ Usage (what scripts and Hydra task configs call)::
     cell.info()                              # success, failure_reason, max_lift_m, slip_m, ...
     frame = cell.render_frame("frontview", (240, 320))   # any camera, for videos
 
-Action semantics of ``exec_actions(actions (N, 5), timestamps (N,))``: action ``i`` becomes the
-target at cell time ``timestamps[i]`` and is held for one control period. The cell steps its
-physics to each timestamp: a target stamped more than half a period in the past is dropped (a
-stale action, counted in ``info()["n_stale_actions"]``); one stamped in the future is preceded by
-periods holding the previous target. Positions are clamped to the workspace box and rate limit
+Action semantics of ``exec_actions(actions (N, 5), timestamps (N,))``: action ``i`` is the target
+held over the one control period that ends at cell time ``timestamps[i]`` (so the controller's
+``now + k * control_dt``, k = 1..N, plays a chunk back to back). The cell steps its physics through
+each period before returning: a target stamped more than half a period before ``now()`` is
+dropped (stale, counted in ``info()["n_stale_actions"]``); one stamped further ahead is preceded
+by periods holding the previous target. Positions are clamped to the workspace box and rate limit
 (``WorkspaceBox``), jaw values binarized at 0.5 (``bit`` form: pass 0/1). The tool orientation is
 held top-down. Images are rendered at most once per control step, only for the requested cameras and only for
 steps that ``get_obs`` returns (the rehang costs physics only).
@@ -60,6 +61,7 @@ class SimCellConfig:
     clamp_force_n: float = 30.0  # per finger, valve open
     jaw_spacing_m: float = 0.14
     osc_kp: float = 300.0
+    controller_decimation: int = 2  # OSC torques recomputed every k physics steps (2 ms each)
     workspace_low_m: Sequence[float] = (0.3, -0.6, 0.005)
     workspace_high_m: Sequence[float] = (1.0, 0.6, 0.9)
     max_step_m: float = 0.05  # per control step
@@ -108,7 +110,7 @@ class SimCellConfig:
         legs go in horizontally along -x at hook height."""
         return RehangConfig(shackle_pos_m=tuple(self.shackle_pos_m), transfer_z_m=float(self.shackle_pos_m[2]),
                             approach_offset_m=(0.12 * self.shackle_mouth_dir_x, 0.0, 0.0), hook_clearance_m=0.0,
-                            lift_m=0.12, withdraw_up_m=0.08, max_speed_mps=0.2, max_accel_mps2=0.25,
+                            lift_m=0.12, withdraw_up_m=0.08, max_speed_mps=0.25, max_accel_mps2=0.3,
                             release_dwell_s=0.8)
 
     def action_space(self) -> ActionSpaceConfig:
@@ -217,7 +219,8 @@ class ChicGraspSimCell:
                             shackle_pos_m=tuple(cfg.shackle_pos_m), shackle_mouth_dir_x=cfg.shackle_mouth_dir_x)
         if self._env is not None:
             self.close()
-        self._env = env = ChicGraspEnv(self.spec, geom, control_freq=cfg.control_hz, osc_kp=cfg.osc_kp)
+        self._env = env = ChicGraspEnv(self.spec, geom, control_freq=cfg.control_hz, osc_kp=cfg.osc_kp,
+                                       controller_decimation=cfg.controller_decimation)
         self.model = env.sim.model._model
         self.data = env.sim.data._data
         self._renderer = _Renderer(self.model, cfg.render_shadows)
