@@ -27,3 +27,7 @@ hydra:
   job:
     chdir: false
   output_subdir: null
+  help:
+    app_name: demo_real.py
+    header: "demo_real.py: record SpaceMouse demonstrations on the real cell (robot=sim: simulated hardware)"
+    footer: "Overrides as key=value (e.g. robot=sim operator=alice). Set-up: docs/hardware.md"

@@ -29,3 +29,7 @@ hydra:
   job:
     chdir: false
   output_subdir: null
+  help:
+    app_name: eval_real.py
+    header: "eval_real.py: evaluate a checkpoint on the real cell, operator-labelled trials, Table I (robot=sim: simulated hardware)"
+    footer: "Overrides as key=value (e.g. robot=sim operator=alice). Set-up: docs/hardware.md"

@@ -88,7 +88,8 @@ def _pybind_arity(doc: str) -> int:
 @pytest.mark.parametrize("module,cls,methods", [
     ("rtde_control", "RTDEControlInterface",
      ["servoL", "servoStop", "initPeriod", "waitPeriod", "setPayload", "setTcp", "stopScript",
-      "disconnect", "reuploadScript", "isProgramRunning", "triggerProtectiveStop", "moveL"]),
+      "disconnect", "reuploadScript", "isProgramRunning", "triggerProtectiveStop", "moveL",
+      "setWatchdog", "kickWatchdog"]),
     ("rtde_receive", "RTDEReceiveInterface",
      ["getActualQ", "getActualTCPPose", "getSafetyStatusBits", "isProtectiveStopped",
       "getTimestamp", "disconnect"]),
@@ -156,6 +157,8 @@ def test_payload_and_tcp_offset_from_config_are_set_before_servoing(loop_factory
     assert robot.payload == (4.0, [0.0, 0.01, 0.09])
     assert robot.tcp_offset == [0, 0, 0.23, 0, 0, 0]
     assert robot.calls[0][2] == [robot.hostname, 250.0]  # RTDEControlInterface(ip, 250.0)
+    # the robot-side RTDE watchdog is armed and kicked every servo cycle
+    assert names.index("setWatchdog") < names.index("servoL") and robot.watchdog_kicks == 3
 
 
 @pytest.mark.parametrize("bad", [[np.nan, 0.0, 0.4], [0.5, np.inf, 0.4], [0.5, 0.0, 1e6]])

@@ -20,7 +20,8 @@ ur10e:
   tcp_offset: [0.0, 0.0, 0.20, 0.0, 0.0, 0.0]   # flange -> jaw centre
   payload_kg: 4.0                               # dual-jaw pneumatic gripper
   payload_cog_m: [0.0, 0.0, 0.08]
-  watchdog_timeout_s: 0.5
+  watchdog_timeout_s: 0.5      # no command for this long: the controller holds position
+  rtde_watchdog_hz: 10         # robot side: the UR stops if servo cycles stop arriving (0: off)
 jaws: {port: null, serial_number: null}         # null: found by USB VID:PID
 home_pos_m: [0.62, 0.0, 0.30]
 rehang: {}                    # RehangConfig fields: set shackle_pos_m for your line

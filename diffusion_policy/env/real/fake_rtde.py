@@ -62,6 +62,7 @@ class FakeUR:
     payload: tuple | None = None
     tcp_offset: list | None = None
     connected_at: float = 0.0
+    watchdog_kicks: int = 0
     lock: threading.Lock = field(default_factory=threading.Lock)
 
     def __post_init__(self):
@@ -221,6 +222,7 @@ class RTDEControlInterface:
         return True
 
     def kickWatchdog(self) -> bool:
+        self._r.watchdog_kicks += 1
         return True
 
     def isProgramRunning(self) -> bool:

@@ -73,6 +73,7 @@ class RobotConfig:
     payload_cog_m: Sequence[float] = (0.0, 0.0, 0.08)
     blend_window_s: float | None = None  # path smoothing; None: 2 max_speed / max_accel
     watchdog_timeout_s: float = 0.5
+    rtde_watchdog_hz: float = 10.0  # robot-side: the UR stops the script if servo cycles stop (0: off)
     protective_stop_unlock_delay_s: float = 5.0
     state_history_s: float = 4.0
     fake: dict = field(default_factory=dict)  # FakeURConfig fields, backend=fake_rtde only
@@ -305,6 +306,9 @@ class RTDEBackend:
         if not self.ctrl.setPayload(float(cfg.payload_kg), [float(v) for v in cfg.payload_cog_m]):
             raise RuntimeError(f"UR10e at {cfg.ip} refused setPayload({cfg.payload_kg}, "
                                f"{list(cfg.payload_cog_m)})")
+        if cfg.rtde_watchdog_hz > 0:
+            # if this process freezes (or dies without closing), the robot itself stops
+            self.ctrl.setWatchdog(float(cfg.rtde_watchdog_hz))
 
     def read(self) -> RobotReading:
         bits = int(self.recv.getSafetyStatusBits())
@@ -322,6 +326,8 @@ class RTDEBackend:
 
     def servo(self, tcp_pose) -> bool:
         cfg = self.cfg
+        if cfg.rtde_watchdog_hz > 0:
+            self.ctrl.kickWatchdog()
         # speed and acceleration are unused by servoL in ur_rtde 1.6 but must be passed
         return bool(self.ctrl.servoL([float(v) for v in tcp_pose], 0.5, 0.5, cfg.dt_s,
                                      cfg.lookahead_s, cfg.gain))
