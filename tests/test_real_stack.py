@@ -241,6 +241,7 @@ def test_protective_stop_halts_servoing_and_recovers_only_on_request(loop_factor
     run_cycles(loop, 100, _cmds((CMD_RECOVER, [0, 0, 0], 0.0)))  # 0.4 s > unlock delay 0.2 s
     names = [c[0] for c in robot.calls]
     assert "unlockProtectiveStop" in names and "reuploadScript" in names
+    assert names.index("setWatchdog", names.index("reuploadScript")) > 0  # re-armed
     assert not loop.status & STATUS_PROTECTIVE_STOP and not robot.protective_stopped
     # resumed holding where the arm is, not toward the target it stopped on
     assert np.allclose(loop.limiter.pos, stopped_at, atol=1e-6)

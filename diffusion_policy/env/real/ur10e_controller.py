@@ -342,7 +342,11 @@ class RTDEBackend:
         self.dash.unlockProtectiveStop()
         if self.recv.isProtectiveStopped():
             return False
-        return bool(self.ctrl.reuploadScript())
+        if not self.ctrl.reuploadScript():
+            return False
+        if self.cfg.rtde_watchdog_hz > 0:  # a fresh script: arm its watchdog again
+            self.ctrl.setWatchdog(float(self.cfg.rtde_watchdog_hz))
+        return True
 
     def close(self) -> None:
         if self.ctrl is None:
