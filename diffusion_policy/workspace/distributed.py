@@ -165,6 +165,11 @@ class DistributedTrainWorkspace(TrainWorkspace):
         # split_batches: one shuffled order on every rank (the shared generator is broadcast from
         # rank 0 at each epoch start), each rank takes its slice of every global batch
         train = self.accelerator.prepare_data_loader(train)
+        self.print(f"data parallel: {self.world_size} process(es) "
+                   f"({self.accelerator.distributed_type.value}), global batch {batch} = "
+                   f"{self.world_size} x {batch // self.world_size}, gradient accumulation "
+                   f"{int(self.cfg.training.gradient_accumulate_every)}, mixed precision "
+                   f"{self.mixed_precision}")
         return train, (val if self.is_main_process else None)
 
     def build_optimizer(self, policy):
