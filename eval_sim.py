@@ -138,31 +138,48 @@ def main(argv=None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     out.mkdir(parents=True, exist_ok=True)
+    # every episode is appended to episodes.jsonl (flushed, fsynced) the moment it is done, so a
+    # crash or kill keeps what was evaluated; Ctrl-C still writes the report for those episodes
+    log_path = out / "episodes.jsonl"
+    log = open(log_path, "w", encoding="utf-8")
+
+    def log_record(record):
+        log.write(json.dumps(eval_report._finite_or_none(json.loads(json.dumps(
+            record, default=eval_report._json_default)))) + "\n")
+        log.flush()
+        os.fsync(log.fileno())
+
     t0 = time.perf_counter()
-    res = runner.evaluate(agent, video_dir=out / "videos", method=name)
+    try:
+        res = runner.evaluate(agent, video_dir=out / "videos", method=name, on_record=log_record,
+                              stop_on_interrupt=True)
+    finally:
+        log.close()
     wall = time.perf_counter() - t0
     n_total = len(res["rows"])
+    if n_total == 0:
+        print(f"interrupted before any episode finished; nothing to report in {out}",
+              file=sys.stderr)
+        return 130
     metadata = dict(
         command=" ".join(["eval_sim.py"] + list(sys.argv[1:] if argv is None else argv)),
         checkpoint=args.checkpoint, policy=args.policy, method=name, exemplars=args.exemplars,
         n_per_exemplar=args.n, seed=args.seed, workers=args.workers, device=device,
-        cell=runner.cell_config_for(agent), wall_time_s=wall,
+        cell=runner.cell_config_for(agent), wall_time_s=wall, interrupted=res["interrupted"],
         finished_at=_dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
         videos=[os.path.relpath(v, out) for v in res["videos"]])
-    # full per-episode records (timelines, info) for later analysis; JSON lines, atomically
-    eval_report.atomic_write_text(out / "episodes.jsonl", "".join(
-        json.dumps(eval_report._finite_or_none(json.loads(json.dumps(
-            r, default=eval_report._json_default)))) + "\n" for r in res["records"]))
     paths = eval_report.write_report(res["rows"], out, timelines=res["timelines"],
                                      metadata=metadata)
     print()
     eval_report.print_table_i(res["rows"], title=f"Table I: {name} in the simulated cell "
                                                   f"({args.n} episodes per exemplar)")
+    if res["interrupted"]:
+        print(f"interrupted: report covers the {n_total} finished episodes")
     print(f"{n_total} episodes in {wall:.1f} s ({n_total / (wall / 60.0):.1f} episodes/min, "
           f"{args.workers} worker(s)); results in {out}")
     print("files: " + ", ".join(sorted(p.name for p in paths.values()))
           + (f", {len(res['videos'])} MP4s in videos/" if res["videos"] else ""))
-    return 0
+    return 130 if res["interrupted"] else 0
 
 
 if __name__ == "__main__":

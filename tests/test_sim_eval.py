@@ -474,3 +474,60 @@ def test_eval_sim_checkpoint_loads_in_workers(tmp_path):
     assert set(metrics) >= {"test/success_rate/chi_1", "test/success_rate/chi_2",
                             "test/mean_pick_time_s"}
     assert all(torch.equal(before[k], v) for k, v in policy.state_dict().items())
+
+
+def test_eval_sim_ctrl_c_keeps_finished_episodes(tmp_path):
+    import signal
+    import time
+
+    out_dir = tmp_path / "eval"
+    env = {**os.environ, "PYTHONPATH": str(REPO / "tests")}
+    proc = subprocess.Popen(
+        [sys.executable, "eval_sim.py", "--policy", "scripted", "--n", "2000", "--exemplars",
+         "chi_1", "--workers", "1", "--cell-factory", FAKE_FACTORY, "-o", str(out_dir),
+         "--no-progress"], cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+        text=True, start_new_session=True)
+    log = out_dir / "episodes.jsonl"
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and (not log.exists() or log.stat().st_size == 0):
+        time.sleep(0.2)
+    assert log.exists(), "no episode was logged"
+    os.killpg(proc.pid, signal.SIGINT)  # what Ctrl-C in a terminal does
+    stdout, stderr = proc.communicate(timeout=120)
+    assert proc.returncode == 130, stderr[-2000:]
+    logged = eval_report.read_jsonl(log)
+    res = json.loads((out_dir / "results.json").read_text())
+    assert res["metadata"]["interrupted"] is True
+    assert 1 <= len(res["episodes"]) == len(logged) < 2000
+    assert "interrupted" in stdout and "Table I" in stdout
+
+
+def test_generate_sim_demos_ctrl_c_keeps_written_demos(tmp_path):
+    import signal
+    import time
+
+    store = tmp_path / "demos.zarr"
+    env = {**os.environ, "PYTHONPATH": str(REPO / "tests")}
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "diffusion_policy.scripts.generate_sim_demos", "--n", "3000",
+         "--exemplars", "chi_1,chi_2", "--workers", "1", "--cameras", "eye_in_hand_rgb",
+         "--image-size", "16", "--cell-factory", FAKE_FACTORY, "-o", str(store),
+         "--no-progress"], cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+        text=True, start_new_session=True)
+    deadline, n = time.monotonic() + 120, 0
+    while time.monotonic() < deadline and n < 2:
+        time.sleep(0.3)
+        try:
+            n = ReplayBuffer.create_from_path(store, mode="r").n_episodes
+        except Exception:  # noqa: BLE001 - not created yet
+            n = 0
+    assert n >= 2, "no demo was written"
+    os.killpg(proc.pid, signal.SIGINT)
+    stdout, stderr = proc.communicate(timeout=120)
+    assert proc.returncode == 130, stderr[-2000:]
+    assert "interrupted: wrote" in stdout
+    rb = ReplayBuffer.create_from_path(store, mode="r")
+    assert 2 <= rb.n_episodes < 3000
+    assert [m["exemplar"] for m in rb.episodes_meta] == ["chi_1"] * rb.n_episodes
+    seeds = [m["seed"] for m in rb.episodes_meta]
+    assert seeds == sorted(seeds)

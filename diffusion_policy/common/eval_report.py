@@ -437,18 +437,25 @@ def write_report(rows: Iterable[Mapping[str, Any]], outdir: str | os.PathLike,
 
 
 def read_jsonl(path: str | os.PathLike) -> list[dict]:
-    """Per-episode dicts from a JSONL trial log (one JSON object a line; blank lines skipped)."""
+    """Per-episode dicts from a JSONL trial log (one JSON object a line; blank lines skipped).
+
+    A last line cut short by a crash (no newline, not JSON) is skipped: logs are appended one
+    flushed line per episode, so everything before it is intact.
+    """
     rows = []
     with open(path, encoding="utf-8") as f:
-        for n, line in enumerate(f, 1):
-            line = line.strip()
-            if not line:
-                continue
-            try:
-                rows.append(json.loads(line))
-            except json.JSONDecodeError as e:
-                raise ValueError(f"{path}:{n}: not a JSON object ({e.msg}); fix or delete the "
-                                 "line") from None
+        lines = f.readlines()
+    for n, raw in enumerate(lines, 1):
+        line = raw.strip()
+        if not line:
+            continue
+        try:
+            rows.append(json.loads(line))
+        except json.JSONDecodeError as e:
+            if n == len(lines) and not raw.endswith("\n"):
+                break  # torn tail of a crashed writer
+            raise ValueError(f"{path}:{n}: not a JSON object ({e.msg}); fix or delete the "
+                             "line") from None
     return rows
 
 

@@ -548,9 +548,14 @@ class SimRunner:
 
     # -------------------------------------------------------------- running
     def evaluate(self, policy, video_dir: str | os.PathLike | None = None,
-                 method: str | None = None) -> dict:
+                 method: str | None = None, on_record: Callable[[dict], None] | None = None,
+                 stop_on_interrupt: bool = False) -> dict:
         """Run every task; returns ``rows`` (report rows), ``records`` (full episode dicts),
-        ``timelines``, ``videos``, ``method``, ``wall_time_s``."""
+        ``timelines``, ``videos``, ``method``, ``wall_time_s``, ``interrupted``.
+
+        ``on_record(record)`` sees each episode as it completes, in task order (eval_sim logs it
+        at once). With ``stop_on_interrupt``, Ctrl-C stops the workers and returns what was done.
+        """
         agent = self.agent_spec(policy)
         validate_exemplars(self.exemplars, self.cell_factory, self.cell_config_for(agent))
         method = method or self.method_name or agent.method_name
@@ -559,16 +564,26 @@ class SimRunner:
         tasks = self.tasks(vdir if self.n_videos > 0 else None)
         t0 = time.perf_counter()
         records, videos = [], []
-        with self._pool(agent) as pool:
-            it = _progress(pool.imap(tasks), len(tasks), f"eval {method}", self.progress)
-            n_ok = 0
-            for out in it:
-                records.append(out["record"])
-                n_ok += bool(out["record"].get("success"))
-                if out.get("video_path"):
-                    videos.append(out["video_path"])
-                if hasattr(it, "set_postfix"):
-                    it.set_postfix(success=f"{n_ok}/{len(records)}")
+        interrupted = False
+        try:
+            with self._pool(agent) as pool:
+                it = _progress(pool.imap(tasks), len(tasks), f"eval {method}", self.progress)
+                n_ok = 0
+                for out in it:
+                    record = out["record"]
+                    record["method"] = method
+                    records.append(record)
+                    if on_record is not None:
+                        on_record(record)
+                    n_ok += bool(record.get("success"))
+                    if out.get("video_path"):
+                        videos.append(out["video_path"])
+                    if hasattr(it, "set_postfix"):
+                        it.set_postfix(success=f"{n_ok}/{len(records)}")
+        except KeyboardInterrupt:
+            if not stop_on_interrupt:
+                raise
+            interrupted = True
         wall = time.perf_counter() - t0
         rows = [episode_row(r, method) for r in records]
         timelines = []
@@ -578,7 +593,7 @@ class SimRunner:
                 if tl is not None:
                     timelines.append(tl)
         return dict(method=method, rows=rows, records=records, timelines=timelines,
-                    videos=videos, wall_time_s=wall)
+                    videos=videos, wall_time_s=wall, interrupted=interrupted)
 
     def run(self, policy) -> dict:
         """Training-log metrics: ``test/success_rate``, per-exemplar success, mean pick time,

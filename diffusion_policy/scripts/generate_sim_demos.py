@@ -124,40 +124,55 @@ def run_plan(pool: EpisodePool, plan: DemoPlan, window: int) -> Iterator[tuple[E
         yield task, handle.get()
 
 
-def collect_demos(pool, plan: DemoPlan, window: int,
-                  on_discard=None, on_result=None) -> Iterator[tuple[EpisodeTask, dict, int]]:
-    """Yield ``(task, result, attempts)`` for every kept demo in canonical order: exemplar by
-    exemplar, seeds ascending, whatever the window (worker count). A later exemplar's demos wait
-    until every exemplar before it is complete. ``attempts``: tries since the previous kept demo.
-    ``on_discard(task, record)`` is called for each failed attempt, ``on_result`` for each result.
+class DemoCollector:
+    """Kept demos in canonical order: exemplar by exemplar, seeds ascending, whatever the window
+    (worker count). A later exemplar's demos wait until every exemplar before it is complete.
+
+    ``run(pool)`` yields ``(task, result, attempts)`` (``attempts``: tries since the previous
+    kept demo); after an interruption ``leftover()`` gives the demos kept but not yet yielded,
+    in the same order. ``on_discard(task, record)`` sees each failed attempt, ``on_result(task,
+    verdict)`` every result.
     """
-    exemplars = list(plan.quota)
-    buffers: dict[str, list] = {ex: [] for ex in exemplars}
-    head = 0
-    try:
-        for task, res in run_plan(pool, plan, window):
+
+    def __init__(self, plan: DemoPlan, window: int, on_discard=None, on_result=None):
+        self.plan, self.window = plan, int(window)
+        self.on_discard, self.on_result = on_discard, on_result
+        self.exemplars = list(plan.quota)
+        self.buffers: dict[str, list] = {ex: [] for ex in self.exemplars}
+        self.head = 0
+
+    def run(self, pool) -> Iterator[tuple[EpisodeTask, dict, int]]:
+        plan = self.plan
+        for task, res in run_plan(pool, plan, self.window):
             verdict = plan.consume(task, bool(res["record"].get("success")))
             if verdict == "keep":
-                buffers[task.exemplar].append((task, res, plan.since_kept[task.exemplar]))
+                self.buffers[task.exemplar].append((task, res, plan.since_kept[task.exemplar]))
                 plan.since_kept[task.exemplar] = 0
-            elif verdict == "discard" and on_discard is not None:
-                on_discard(task, res["record"])
-            if on_result is not None:
-                on_result(task, verdict)
-            while head < len(exemplars):
-                ex = exemplars[head]
-                while buffers[ex]:
-                    yield buffers[ex].pop(0)
+            elif verdict == "discard" and self.on_discard is not None:
+                self.on_discard(task, res["record"])
+            if self.on_result is not None:
+                self.on_result(task, verdict)
+            while self.head < len(self.exemplars):
+                ex = self.exemplars[self.head]
+                while self.buffers[ex]:
+                    yield self.buffers[ex].pop(0)
                 if plan.wants(ex):
                     break
-                head += 1
+                self.head += 1
             if plan.done:
-                break
-    finally:
-        # interrupted or finished: what was kept is still written, in exemplar order
-        for ex in exemplars[head:]:
-            while buffers[ex]:
-                yield buffers[ex].pop(0)
+                return
+
+    def leftover(self) -> list[tuple[EpisodeTask, dict, int]]:
+        out = []
+        for ex in self.exemplars:
+            out += self.buffers[ex]
+            self.buffers[ex] = []
+        return out
+
+
+def collect_demos(pool, plan: DemoPlan, window: int, on_discard=None, on_result=None):
+    """``DemoCollector(plan, window, ...).run(pool)``."""
+    return DemoCollector(plan, window, on_discard, on_result).run(pool)
 
 
 def continue_seeds(rb, exemplars: Sequence[str], seed: int) -> dict[str, int]:
@@ -252,34 +267,44 @@ def main(argv: Sequence[str] | None = None) -> int:
         bar = tqdm(total=args.n, desc="demos", unit="demo", dynamic_ncols=True)
     window = max(2 * args.workers, 1)
     interrupted = False
+
+    def discarded(task, rec):
+        failures[task.exemplar][rec.get("failure_reason") or "unknown"] += 1
+
+    def progress(task, verdict):
+        if bar is not None:
+            bar.set_postfix(attempts=sum(plan.attempts.values()),
+                            failed=sum(sum(c.values()) for c in failures.values()))
+
+    def write(task, res, attempts):
+        rec = res["record"]
+        steps = store_dtypes(res["steps"])
+        meta = dict(
+            exemplar=task.exemplar, seed=int(task.seed), success=True,
+            attempts=int(attempts), last_attempted_seed=int(task.seed),
+            start_time=rec.get("start_time") or _dt.datetime.now(
+                _dt.timezone.utc).isoformat(timespec="seconds"),
+            source="sim_scripted_expert", expert_style=args.style or "expert",
+            n_pick_steps=int(rec.get("n_pick_steps") or len(steps["action"])),
+            pick_time_s=rec.get("pick_time_s"), total_time_s=rec.get("total_time_s"),
+            cameras=list(args.cameras), image_size=args.image_size)
+        rb.add_episode(steps, meta)
+        if bar is not None:
+            bar.update(1)
+        return len(steps["action"])
+
+    collector = DemoCollector(plan, window, discarded, progress)
     try:
         with EpisodePool(spec, args.workers if args.workers > 1 else 0) as pool:
-            def discarded(task, rec):
-                failures[task.exemplar][rec.get("failure_reason") or "unknown"] += 1
-
-            def progress(task, verdict):
-                if bar is not None:
-                    bar.set_postfix(attempts=sum(plan.attempts.values()),
-                                    failed=sum(sum(c.values()) for c in failures.values()))
-
-            for task, res, attempts in collect_demos(pool, plan, window, discarded, progress):
-                rec = res["record"]
-                steps = store_dtypes(res["steps"])
-                meta = dict(
-                    exemplar=task.exemplar, seed=int(task.seed), success=True,
-                    attempts=int(attempts), last_attempted_seed=int(task.seed),
-                    start_time=rec.get("start_time") or _dt.datetime.now(
-                        _dt.timezone.utc).isoformat(timespec="seconds"),
-                    source="sim_scripted_expert", expert_style=args.style or "expert",
-                    n_pick_steps=int(rec.get("n_pick_steps") or len(steps["action"])),
-                    pick_time_s=rec.get("pick_time_s"), total_time_s=rec.get("total_time_s"),
-                    cameras=list(args.cameras), image_size=args.image_size)
-                rb.add_episode(steps, meta)
-                n_steps_added += len(steps["action"])
-                if bar is not None:
-                    bar.update(1)
+            for item in collector.run(pool):
+                n_steps_added += write(*item)
     except KeyboardInterrupt:
         interrupted = True
+        # demos already kept for later exemplars are written too; reopening drops whatever an
+        # append cut short by the interrupt left unpublished
+        rb = ReplayBuffer.create_from_path(out, mode="a")
+        for item in collector.leftover():
+            n_steps_added += write(*item)
     finally:
         if bar is not None:
             bar.close()
