@@ -152,3 +152,14 @@ def test_failure_reasons_are_protocol_reasons():
     assert cell.info()["failure_reason"] in FAILURE_REASONS
     assert isinstance(cell.rehang_config, RehangConfig)
     cell.close()
+
+
+def test_exploding_state_is_unstable_physics():
+    cell = make_sim_cell({"exemplar": "chi_1", "cameras": []})
+    obs = cell.reset(seed=0)
+    cell.data.qvel[cell._carcass_dadr:cell._carcass_dadr + 3] = [0.0, 0.0, 1e9]  # a kick no solver survives
+    a = np.concatenate([obs["robot_eef_pos"][-1], [0, 0]])
+    cell.exec_actions(np.tile(a, (3, 1)), cell.now() + cell.control_dt_s * np.arange(1, 4))
+    info = cell.info()
+    assert info["failure_reason"] == "unstable_physics" and info["unstable_detail"]
+    cell.close()

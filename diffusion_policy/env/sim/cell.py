@@ -209,6 +209,11 @@ class ChicGraspSimCell:
         self._t = 0.0
         self._episode: CarcassEpisode | None = None
         self._seed = None
+        self._score = _GraspScore()
+        self._n_stale = self._n_steps = 0
+        self._applied_log: list[tuple[float, float, float]] = []
+        self._clamp_force_n = cfg.clamp_force_n
+        self._target = np.concatenate([self._home_pos, [0.0, 0.0]])
 
     # ------------------------------------------------------------------ construction
     def _build(self, exemplar: str):
@@ -276,7 +281,7 @@ class ChicGraspSimCell:
     def _apply_gripper_params(self):
         m, cfg = self.model, self.cfg
         for a in self._jaw_act:
-            m.actuator_gear[a, 0] = cfg.clamp_force_n
+            m.actuator_gear[a, 0] = getattr(self, "_clamp_force_n", cfg.clamp_force_n)
         # jaw spacing: move both finger bodies of each jaw (nominal build: 140 mm)
         delta = (cfg.jaw_spacing_m - 0.14) / 2
         for j, sgn in (("left", 1.0), ("right", -1.0)):
@@ -298,8 +303,7 @@ class ChicGraspSimCell:
         ex = options.get("exemplar")
         if ex is not None and ex != self.exemplar:
             self._build(ex)
-        if "clamp_force_n" in options:
-            self.cfg = dataclasses.replace(self.cfg, clamp_force_n=float(options["clamp_force_n"]))
+        self._clamp_force_n = float(options.get("clamp_force_n", self.cfg.clamp_force_n))  # this episode only
         self._seed = seed
         self._rng = np.random.default_rng(seed)
         env = self._env
@@ -309,6 +313,7 @@ class ChicGraspSimCell:
         self._place_carcass(ep)
         self._target = np.concatenate([self._home_pos, [0.0, 0.0]])
         self._score = _GraspScore()
+        self._badqacc_seen = int(self.data.warning[mujoco.mjtWarning.mjWARN_BADQACC].number)
         self._n_stale = 0
         self._n_steps = 0
         self._applied_log: list[tuple[float, float, float]] = []
@@ -358,7 +363,8 @@ class ChicGraspSimCell:
             unstable_detail=s.unstable_detail, sim_time_s=self._t, n_control_steps=self._n_steps,
             n_stale_actions=self._n_stale, workspace_clamps=self.box.report.as_dict(),
             carcass_episode=self._episode.to_dict() if self._episode else None,
-            pad_friction_x_force_n=(self._episode.pad_friction * self.cfg.clamp_force_n) if self._episode else None,
+            clamp_force_n=self._clamp_force_n,
+            pad_friction_x_force_n=(self._episode.pad_friction * self._clamp_force_n) if self._episode else None,
         )
 
     # ------------------------------------------------------------------ extras
@@ -444,7 +450,12 @@ class ChicGraspSimCell:
 
     def _check_stability(self):
         d = self.data
-        if not (np.all(np.isfinite(d.qpos)) and np.all(np.isfinite(d.qvel))):
+        # MuJoCo resets the data itself on a diverging step and only counts a warning: catch that
+        bad = int(d.warning[mujoco.mjtWarning.mjWARN_BADQACC].number)
+        if bad > self._badqacc_seen:
+            self._badqacc_seen = bad
+            self._mark_unstable("MuJoCo diverged (bad qacc) and reset the state")
+        elif not (np.all(np.isfinite(d.qpos)) and np.all(np.isfinite(d.qvel))):
             self._mark_unstable("non-finite state")
         elif np.max(np.abs(d.qvel)) > 200.0:
             self._mark_unstable(f"joint speed {np.max(np.abs(d.qvel)):.0f} (explosion)")
