@@ -200,6 +200,15 @@ def test_ibc_dfo_variants_and_state_roundtrip(variant):
         assert normalized[..., :3].abs().max() <= 1.0 + 1e-5
 
 
+def test_ibc_energy_split_first_layer_is_the_concatenated_linear():
+    torch.manual_seed(0)
+    policy = tiny_ibc()
+    feature = torch.randn(3, policy.energy.obs_in.in_features)
+    candidates = torch.randn(3, 50, 10)
+    torch.testing.assert_close(policy.energy.logits_concat(feature, candidates),
+                               policy.energy(feature, candidates.clone()), atol=1e-5, rtol=1e-5)
+
+
 # ---------------------------------------------------------------------------- LSTM-GMM
 def tiny_lstm(shape_meta=LOWDIM_META, **kw):
     args = dict(horizon=10, n_obs_steps=10, rnn_hidden_dim=64, crop_shape=[20, 20])
@@ -256,6 +265,34 @@ def test_lstm_gmm_needs_obs_for_the_whole_sequence_and_roundtrips():
         torch.manual_seed(t)
         b = clone.predict_action(obs)
         assert torch.equal(a["action_pred"], b["action_pred"])
+
+
+# ---------------------------------------------------------------------------- speed options
+def test_channels_last_and_bf16_encoder_options_keep_the_policy_usable():
+    torch.manual_seed(0)
+    batch = synthetic_batch(IMAGE_META, batch_size=2)
+    plain = tiny_diffusion(IMAGE_META)
+    plain.set_normalizer(fit_normalizer(batch, IMAGE_META))
+    fast = tiny_diffusion(IMAGE_META, channels_last=True)
+    state = plain.state_dict()
+    fast.load_state_dict(state)
+    assert all(v.is_contiguous() for v in fast.state_dict().values())  # safetensors-ready
+    plain.eval()
+    fast.eval()
+    obs = obs_window(batch, 2)
+    torch.manual_seed(4)
+    a = plain.predict_action(obs)
+    torch.manual_seed(4)
+    b = fast.predict_action(obs)
+    torch.testing.assert_close(a["action_pred"], b["action_pred"], atol=1e-4, rtol=1e-4)
+    mixed = tiny_diffusion(IMAGE_META, encoder_autocast="bfloat16")
+    mixed.load_state_dict(state)
+    mixed.train()
+    loss, _ = mixed.compute_loss(batch)
+    loss.backward()
+    assert torch.isfinite(loss) and mixed.obs_encoder.trunks["left_rgb"][0].weight.grad.dtype == torch.float32
+    with pytest.raises(ValueError, match="autocast_dtype"):
+        tiny_diffusion(IMAGE_META, encoder_autocast="int8")
 
 
 # ---------------------------------------------------------------------------- encoder, errors

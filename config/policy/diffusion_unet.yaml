@@ -28,6 +28,8 @@ crop_shape: [84, 84]
 share_rgb_model: false
 num_keypoints: 32
 feature_dim: 64
+channels_last: false
+encoder_autocast: null   # bfloat16: mixed-precision image path (faster CPU/GPU training, not bit-equal)
 
 # ablation: separate jaw head trained with BCE on the same features (U-Net then diffuses x, y, z)
 jaw_head: false

@@ -28,8 +28,11 @@ clip_samples: false
 final_selection: sample  # sample | argmax
 temperature: 1.0
 
-# observation encoder (rgb keys)
+# observation encoder (rgb keys); encoder_autocast: bfloat16 = mixed-precision image path
 crop_shape: [84, 84]
 share_rgb_model: false
 num_keypoints: 32
 feature_dim: 64
+channels_last: false
+encoder_autocast: null
+fast_inference: true     # observation share of the first layer once per call (same math)

@@ -16,8 +16,10 @@ min_std: 0.0001
 low_noise_eval: true
 tanh_means: true
 
-# observation encoder (rgb keys)
+# observation encoder (rgb keys); encoder_autocast: bfloat16 = mixed-precision image path
 crop_shape: [84, 84]
 share_rgb_model: false
 num_keypoints: 32
 feature_dim: 64
+channels_last: false
+encoder_autocast: null

@@ -38,7 +38,8 @@ class DiffusionUnetPolicy(nn.Module):
                  down_dims: Sequence[int] = (256, 512, 1024), kernel_size: int = 5, n_groups: int = 8,
                  diffusion_step_embed_dim: int = 128, cond_predict_scale: bool = True,
                  crop_shape: Sequence[int] | None = (84, 84), share_rgb_model: bool = False,
-                 num_keypoints: int = 32, feature_dim: int = 64, jaw_head: bool = False,
+                 num_keypoints: int = 32, feature_dim: int = 64,
+                 channels_last: bool = False, encoder_autocast: str | None = None, jaw_head: bool = False,
                  jaw_head_hidden: int = 512, jaw_loss_weight: float = 1.0, fast_inference: bool = True):
         super().__init__()
         self.obs_specs, action_shape = parse_shape_meta(shape_meta)
@@ -56,7 +57,8 @@ class DiffusionUnetPolicy(nn.Module):
         self.jaw_loss_weight = float(jaw_loss_weight)
         self.fast_inference = bool(fast_inference)
         self.num_inference_steps = int(num_inference_steps)
-        self.obs_encoder = ObsEncoder(shape_meta, crop_shape, share_rgb_model, num_keypoints, feature_dim)
+        self.obs_encoder = ObsEncoder(shape_meta, crop_shape, share_rgb_model, num_keypoints, feature_dim,
+                                       channels_last=channels_last, autocast_dtype=encoder_autocast)
         self.global_cond_dim = self.obs_encoder.out_dim * self.n_obs_steps
         self.diffused_dim = 3 if self.jaw_head_enabled else 5
         self.model = ConditionalUnet1D(self.diffused_dim, self.global_cond_dim, diffusion_step_embed_dim,
@@ -152,10 +154,11 @@ class DiffusionUnetPolicy(nn.Module):
         return x
 
     def predict_action(self, obs: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        """``{key: (B, >=n_obs_steps, ...)}`` -> ``action`` (B, n_action_steps, 5) jaws binarized and
+        """``{key: (B, >=n_obs_steps, ...)}`` (the latest n_obs_steps frames are used) -> ``action``
+        (B, n_action_steps, 5) jaws binarized and
         ``action_pred`` (B, horizon, 5) raw, world units. Uses the global torch RNG for the noise."""
         with torch.inference_mode():
-            nobs = normalize_obs(self.normalizer, obs, self.obs_specs, self.n_obs_steps, "obs")
+            nobs = normalize_obs(self.normalizer, obs, self.obs_specs, self.n_obs_steps, "obs", last=True)
             bsz = next(iter(nobs.values())).shape[0]
             cond = self._global_cond(nobs, bsz)
             noise = torch.randn(bsz, self.horizon, self.diffused_dim, device=cond.device, dtype=cond.dtype)

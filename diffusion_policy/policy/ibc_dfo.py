@@ -30,7 +30,8 @@ class IbcDfoPolicy(nn.Module):
                  noise_schedule: str = "constant", noise_scale: float = 0.03, noise_shrink: float = 0.5,
                  clip_samples: bool = False, final_selection: str = "sample", temperature: float = 1.0,
                  crop_shape=(84, 84), share_rgb_model: bool = False, num_keypoints: int = 32,
-                 feature_dim: int = 64):
+                 feature_dim: int = 64, channels_last: bool = False, encoder_autocast: str | None = None,
+                 fast_inference: bool = True):
         super().__init__()
         self.obs_specs, action_shape = parse_shape_meta(shape_meta)
         if action_shape != (5,):
@@ -41,9 +42,11 @@ class IbcDfoPolicy(nn.Module):
         self.horizon, self.n_obs_steps, self.n_action_steps = int(horizon), int(n_obs_steps), int(n_action_steps)
         self.action_dim = 5
         self.train_n_neg = int(train_n_neg)
+        self.fast_inference = bool(fast_inference)
         self.dfo = DFOConfig(int(pred_n_samples), int(pred_n_iter), noise_schedule, float(noise_scale),
                              float(noise_shrink), bool(clip_samples), final_selection, float(temperature))
-        self.obs_encoder = ObsEncoder(shape_meta, crop_shape, share_rgb_model, num_keypoints, feature_dim)
+        self.obs_encoder = ObsEncoder(shape_meta, crop_shape, share_rgb_model, num_keypoints, feature_dim,
+                                       channels_last=channels_last, autocast_dtype=encoder_autocast)
         self.energy = EnergyMLP(self.obs_encoder.out_dim * self.n_obs_steps,
                                 self.n_action_steps * self.action_dim, hidden_dim, n_hidden_layers, dropout)
         self.normalizer = LinearNormalizer()
@@ -105,13 +108,17 @@ class IbcDfoPolicy(nn.Module):
 
     def predict_action(self, obs: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         with torch.inference_mode():
-            nobs = normalize_obs(self.normalizer, obs, self.obs_specs, self.n_obs_steps, "obs")
+            nobs = normalize_obs(self.normalizer, obs, self.obs_specs, self.n_obs_steps, "obs", last=True)
             bsz = next(iter(nobs.values())).shape[0]
-            emb = self.energy.obs_embedding(self._obs_feature(nobs, bsz))  # once per call
+            feature = self._obs_feature(nobs, bsz)
             low = self.action_low.repeat(self.n_action_steps)
             high = self.action_high.repeat(self.n_action_steps)
-            flat = derivative_free_optimize(lambda s: self.energy.logits_from_embedding(emb, s),
-                                            bsz, low, high, self.dfo)
+            if self.fast_inference:  # observation share of the first layer once per call
+                emb = self.energy.obs_embedding(feature)
+                score = lambda s: self.energy.logits_from_embedding(emb, s)  # noqa: E731
+            else:  # plain path: the first layer sees [obs, action] for every candidate
+                score = lambda s: self.energy.logits_concat(feature, s)  # noqa: E731
+            flat = derivative_free_optimize(score, bsz, low, high, self.dfo)
             naction = flat.reshape(bsz, self.n_action_steps, self.action_dim)
             action, action_pred = decode_action(self.normalizer, naction)
         return {"action": action.clone(), "action_pred": action_pred.clone()}

@@ -26,7 +26,8 @@ class LstmGmmPolicy(nn.Module):
                  rnn_hidden_dim: int = 1000, rnn_num_layers: int = 2, rnn_horizon: int = 10,
                  num_modes: int = 5, min_std: float = 1e-4, low_noise_eval: bool = True,
                  tanh_means: bool = True, crop_shape=(84, 84), share_rgb_model: bool = False,
-                 num_keypoints: int = 32, feature_dim: int = 64):
+                 num_keypoints: int = 32, feature_dim: int = 64,
+                 channels_last: bool = False, encoder_autocast: str | None = None):
         super().__init__()
         self.obs_specs, action_shape = parse_shape_meta(shape_meta)
         if action_shape != (5,):
@@ -37,7 +38,8 @@ class LstmGmmPolicy(nn.Module):
         self.horizon, self.n_obs_steps, self.n_action_steps = int(horizon), int(n_obs_steps), 1
         self.rnn_horizon = int(rnn_horizon)
         self.action_dim = 5
-        self.obs_encoder = ObsEncoder(shape_meta, crop_shape, share_rgb_model, num_keypoints, feature_dim)
+        self.obs_encoder = ObsEncoder(shape_meta, crop_shape, share_rgb_model, num_keypoints, feature_dim,
+                                       channels_last=channels_last, autocast_dtype=encoder_autocast)
         self.rnn = RNNGMM(self.obs_encoder.out_dim, self.action_dim, rnn_hidden_dim, rnn_num_layers,
                           num_modes, min_std, low_noise_eval, tanh_means)
         self.normalizer = LinearNormalizer()

@@ -25,8 +25,10 @@ def check_action_batch(action, horizon: int, action_dim: int, where: str = "batc
 
 
 def normalize_obs(normalizer: LinearNormalizer, obs: Mapping[str, torch.Tensor],
-                  specs: Sequence[ObsSpec], n_steps: int, where: str) -> dict[str, torch.Tensor]:
-    """Validate and normalize the first ``n_steps`` frames of every shape_meta key."""
+                  specs: Sequence[ObsSpec], n_steps: int, where: str, last: bool = False
+                  ) -> dict[str, torch.Tensor]:
+    """Validate and normalize ``n_steps`` frames of every shape_meta key: the first ones of a
+    training sample (its history), or with ``last`` the latest ones of a cell observation."""
     check_obs_batch(obs, specs, n_steps, where)
     out = {}
     for s in specs:
@@ -34,7 +36,8 @@ def normalize_obs(normalizer: LinearNormalizer, obs: Mapping[str, torch.Tensor],
             raise ShapeMetaError(f"the policy's normalizer has no entry for obs key {s.key!r} (has "
                                  f"{list(normalizer.keys())}); call set_normalizer with one fitted "
                                  f"on a dataset holding every shape_meta key")
-        out[s.key] = normalizer[s.key].normalize(obs[s.key][:, :n_steps])
+        frames = obs[s.key][:, -n_steps:] if last else obs[s.key][:, :n_steps]
+        out[s.key] = normalizer[s.key].normalize(frames)
     return out
 
 

@@ -35,5 +35,14 @@ class EnergyMLP(nn.Module):
         h = self.drop_in(torch.relu(obs_emb[:, None, :] + self.action_in(actions)))
         return self.out(self.hidden(h)).squeeze(-1)
 
+    def logits_concat(self, obs_feature: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """Same function as :meth:`forward`, computed as one linear layer over the concatenated
+        [obs, action] of every candidate (the plain formulation, kept as reference)."""
+        n = actions.shape[1]
+        x = torch.cat([obs_feature[:, None, :].expand(-1, n, -1), actions], dim=-1)
+        weight = torch.cat([self.obs_in.weight, self.action_in.weight], dim=1)
+        h = self.drop_in(torch.relu(nn.functional.linear(x, weight, self.obs_in.bias)))
+        return self.out(self.hidden(h)).squeeze(-1)
+
     def forward(self, obs_feature: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         return self.logits_from_embedding(self.obs_embedding(obs_feature), actions)

@@ -122,6 +122,13 @@ def crop_images(images: torch.Tensor, crop_hw: tuple[int, int], random: bool,
     return images[batch, chan, rows, cols]
 
 
+def _contiguous_state(module, state_dict, prefix, local_metadata):
+    for k, v in state_dict.items():
+        if k.startswith(prefix) and isinstance(v, torch.Tensor) and not v.is_contiguous():
+            state_dict[k] = v.contiguous()
+    return state_dict
+
+
 class ImageFeatureHead(nn.Module):
     """Spatial softmax + linear to a ``feature_dim`` vector, for one camera."""
 
@@ -140,12 +147,19 @@ class ObsEncoder(nn.Module):
     ``share_rgb_model``: one ResNet trunk for every camera (cameras batched through it together),
     each camera keeping its own keypoint head; otherwise one trunk per camera. Images are cropped to
     ``crop_shape`` (random window in training mode, centre in eval mode); ``None`` keeps full size.
+    ``channels_last``: keep trunk weights and images NHWC (oneDNN's preferred layout).
+    ``autocast_dtype``: e.g. ``"bfloat16"`` runs the image path under autocast (mixed precision,
+    weights stay float32; about 2x faster ResNet training on CPUs with AMX); ``None`` = float32.
     """
 
     def __init__(self, shape_meta: Mapping, crop_shape: Sequence[int] | None = (84, 84),
                  share_rgb_model: bool = False, num_keypoints: int = 32, feature_dim: int = 64,
-                 group_norm: bool = True):
+                 group_norm: bool = True, channels_last: bool = False, autocast_dtype: str | None = None):
         super().__init__()
+        if autocast_dtype not in (None, "bfloat16", "float16"):
+            raise ValueError(f"autocast_dtype must be null, 'bfloat16' or 'float16', got {autocast_dtype!r}")
+        self.autocast_dtype = getattr(torch, autocast_dtype) if autocast_dtype else None
+        self.channels_last = bool(channels_last)
         self.specs, _ = parse_shape_meta(shape_meta)
         self.rgb_keys = [s.key for s in self.specs if s.type == "rgb"]
         self.low_dim_keys = [s.key for s in self.specs if s.type == "low_dim"]
@@ -177,22 +191,35 @@ class ObsEncoder(nn.Module):
                 heads[k] = ImageFeatureHead(fmap.shape[1], fmap.shape[2], fmap.shape[3],
                                             num_keypoints, feature_dim)
             self.heads = nn.ModuleDict(heads)
+            if self.channels_last:
+                self.trunks.to(memory_format=torch.channels_last)
+                # checkpoints (safetensors) want contiguous tensors: hand out NCHW copies
+                self._register_state_dict_hook(_contiguous_state)
         self.out_dim = len(self.rgb_keys) * self.feature_dim + sum(shapes[k][0] for k in self.low_dim_keys)
 
     def _crop(self, x: torch.Tensor) -> torch.Tensor:
-        if self.crop_shape is None:
-            return x
-        return crop_images(x, self.crop_shape, random=self.training)
+        if self.crop_shape is not None:
+            x = crop_images(x, self.crop_shape, random=self.training)
+        if self.channels_last:
+            x = x.contiguous(memory_format=torch.channels_last)
+        return x
+
+    def _image_features(self, obs: Mapping[str, torch.Tensor]) -> list[torch.Tensor]:
+        if self.share_rgb_model:
+            images = [self._crop(obs[k]) for k in self.rgb_keys]
+            n = images[0].shape[0]
+            fmaps = self.trunks["shared"](torch.cat(images, dim=0)).split(n, dim=0)
+            return [self.heads[k](f) for k, f in zip(self.rgb_keys, fmaps)]
+        return [self.heads[k](self.trunks[k](self._crop(obs[k]))) for k in self.rgb_keys]
 
     def forward(self, obs: Mapping[str, torch.Tensor]) -> torch.Tensor:
         features = []
         if self.rgb_keys:
-            if self.share_rgb_model:
-                images = [self._crop(obs[k]) for k in self.rgb_keys]
-                n = images[0].shape[0]
-                fmaps = self.trunks["shared"](torch.cat(images, dim=0)).split(n, dim=0)
-                features += [self.heads[k](f) for k, f in zip(self.rgb_keys, fmaps)]
+            if self.autocast_dtype is not None:
+                device_type = obs[self.rgb_keys[0]].device.type
+                with torch.autocast(device_type=device_type, dtype=self.autocast_dtype):
+                    features += [f.float() for f in self._image_features(obs)]
             else:
-                features += [self.heads[k](self.trunks[k](self._crop(obs[k]))) for k in self.rgb_keys]
+                features += self._image_features(obs)
         features += [obs[k] for k in self.low_dim_keys]
         return torch.cat(features, dim=-1)

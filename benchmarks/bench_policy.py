@@ -1,0 +1,351 @@
+"""Policy speed: ``predict_action`` latency and training-step throughput, eager vs optimized.
+
+Every figure is measured interleaved with its baseline in the same run (the machine may be
+shared), and outputs of the optimized paths are checked against the plain ones. Prints figures
+and ratios; never asserts on wall-clock time.
+
+  python benchmarks/bench_policy.py                      # all policies, image setting, CPU (+CUDA)
+  python benchmarks/bench_policy.py --setting reference  # diffusion_policy's real-robot setting
+  python benchmarks/bench_policy.py --policies diffusion_unet --ddim-steps 8 16 --no-train
+"""
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import os
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from diffusion_policy.common.normalizer import LinearNormalizer, SingleFieldLinearNormalizer  # noqa: E402
+from diffusion_policy.model.diffusion.ema import EMAModel  # noqa: E402
+from diffusion_policy.policy.diffusion_unet import DiffusionUnetPolicy  # noqa: E402
+from diffusion_policy.policy.ibc_dfo import IbcDfoPolicy  # noqa: E402
+from diffusion_policy.policy.lstm_gmm import LstmGmmPolicy  # noqa: E402
+
+LOW_DIM = {"robot_joint_pos": {"shape": [6], "type": "low_dim"}, "jaw_state": {"shape": [2], "type": "low_dim"}}
+SETTINGS = {
+    # ChicGrasp's image task: three 96x96 cameras, two frames, crop 84
+    "image": {"cameras": ["eye_in_hand_rgb", "left_rgb", "right_rgb"], "size": 96, "crop": 84},
+    # diffusion_policy's real-robot setting: two 96x96 cameras, crop 84, U-Net [256, 512, 1024]
+    "reference": {"cameras": ["left_rgb", "right_rgb"], "size": 96, "crop": 84},
+}
+
+
+def shape_meta(setting: str, small: bool) -> dict:
+    s = SETTINGS[setting]
+    size = 32 if small else s["size"]
+    obs = {k: {"shape": [3, size, size], "type": "rgb"} for k in s["cameras"]}
+    obs.update(LOW_DIM)
+    return {"obs": obs, "action": {"shape": [5]}}
+
+
+def crop(setting: str, small: bool) -> list[int]:
+    c = 28 if small else SETTINGS[setting]["crop"]
+    return [c, c]
+
+
+def policy_specs(setting: str, small: bool) -> dict:
+    """name -> (class, kwargs, horizon, n_obs_steps): the configs of config/policy at full size."""
+    meta, cs = shape_meta(setting, small), crop(setting, small)
+    unet = dict(down_dims=[32, 64, 128], diffusion_step_embed_dim=32) if small else {}
+    ibc = dict(hidden_dim=128, train_n_neg=64, pred_n_samples=128) if small else {}
+    lstm = dict(rnn_hidden_dim=64) if small else {}
+    return {
+        "diffusion_unet": (DiffusionUnetPolicy, dict(shape_meta=meta, crop_shape=cs, horizon=16, n_obs_steps=2,
+                                                     n_action_steps=8, **unet), 16, 2),
+        "ibc_dfo": (IbcDfoPolicy, dict(shape_meta=meta, crop_shape=cs, horizon=2, n_obs_steps=2, n_action_steps=1,
+                                       **ibc), 2, 2),
+        "lstm_gmm": (LstmGmmPolicy, dict(shape_meta=meta, crop_shape=cs, horizon=10, n_obs_steps=10,
+                                         n_action_steps=1, **lstm), 10, 10),
+    }
+
+
+def synthetic_batch(meta: dict, batch_size: int, steps: int, device, seed: int = 0) -> dict:
+    g = torch.Generator().manual_seed(seed)
+    obs = {}
+    for k, spec in meta["obs"].items():
+        shape = (batch_size, steps, *spec["shape"])
+        obs[k] = torch.rand(shape, generator=g) if spec["type"] == "rgb" else torch.randn(shape, generator=g)
+    pos = torch.randn(batch_size, steps, 3, generator=g) * 0.1 + torch.tensor([0.6, 0.0, 0.3])
+    jaws = (torch.rand(batch_size, steps, 2, generator=g) > 0.5).float()
+    batch = {"obs": obs, "action": torch.cat([pos, jaws], dim=-1)}
+    return to_device(batch, device)
+
+
+def to_device(x, device):
+    if isinstance(x, dict):
+        return {k: to_device(v, device) for k, v in x.items()}
+    return x.to(device)
+
+
+def make_normalizer(meta: dict, batch: dict) -> LinearNormalizer:
+    n = LinearNormalizer()
+    low = {k: v.cpu() for k, v in batch["obs"].items() if meta["obs"][k]["type"] == "low_dim"}
+    n.fit({"action": batch["action"].cpu(), **low}, fixed_ranges={"action": {3: (0, 1), 4: (0, 1)}})
+    for k, spec in meta["obs"].items():
+        if spec["type"] == "rgb":
+            n[k] = SingleFieldLinearNormalizer.create_image()
+    return n
+
+
+def sync(device) -> None:
+    if torch.device(device).type == "cuda":
+        torch.cuda.synchronize()
+
+
+def timed(fn, device) -> tuple[float, float]:
+    """(wall ms, process CPU ms) of one call."""
+    sync(device)
+    w0, c0 = time.perf_counter(), time.process_time()
+    fn()
+    sync(device)
+    return (time.perf_counter() - w0) * 1e3, (time.process_time() - c0) * 1e3
+
+
+def interleaved(variants: dict, repeats: int, device, warmup: int = 1) -> dict:
+    """Run each variant ``repeats`` times in round-robin order -> {name: {p50, p95, cpu_p50}}."""
+    for fn in variants.values():
+        for _ in range(warmup):
+            fn()
+    walls = {k: [] for k in variants}
+    cpus = {k: [] for k in variants}
+    for _ in range(repeats):
+        for name, fn in variants.items():
+            w, c = timed(fn, device)
+            walls[name].append(w)
+            cpus[name].append(c)
+    return {k: {"p50_ms": float(np.percentile(walls[k], 50)), "p95_ms": float(np.percentile(walls[k], 95)),
+                "cpu_p50_ms": float(np.percentile(cpus[k], 50)), "n": repeats} for k in variants}
+
+
+def build(spec, batch, device, **overrides):
+    cls, kwargs, _, _ = spec
+    policy = cls(**{**kwargs, **overrides})
+    policy.set_normalizer(make_normalizer(kwargs["shape_meta"], batch))
+    if torch.device(device).type != "cpu":  # built on the CPU already
+        policy = policy.to(device)
+    return policy.eval()
+
+
+# ------------------------------------------------------------------------------ latency
+def bench_latency(name, spec, args, device, out_rows):
+    cls, kwargs, horizon, n_obs = spec
+    meta = kwargs["shape_meta"]
+    batch = synthetic_batch(meta, 1, max(horizon, n_obs), device)
+    torch.manual_seed(0)
+    policy = build(spec, batch, device)
+    obs = {k: v[:, :n_obs] for k, v in batch["obs"].items()}
+
+    def call(flag):
+        def run():
+            policy.fast_inference = flag
+            policy.reset()
+            return policy.predict_action(obs)
+        return run
+
+    def same_output(flag_a, flag_b):
+        outs = []
+        for flag in (flag_a, flag_b):
+            torch.manual_seed(123)
+            outs.append(call(flag)()["action_pred"])
+        return float((outs[0] - outs[1]).abs().max())
+
+    if name == "diffusion_unet":
+        for steps in args.ddim_steps:
+            policy.num_inference_steps = steps
+            diff = same_output(False, True)
+            r = interleaved({"eager": call(False), "optimized": call(True)}, args.repeats, device)
+            out_rows.append(dict(kind="latency", policy=name, device=str(device), ddim_steps=steps, **flat(r),
+                                 speedup=r["eager"]["p50_ms"] / r["optimized"]["p50_ms"], max_abs_diff=diff))
+            report(out_rows[-1])
+    elif name == "ibc_dfo":
+        diff = same_output(False, True)
+        r = interleaved({"eager": call(False), "optimized": call(True)}, args.repeats, device)
+        out_rows.append(dict(kind="latency", policy=name, device=str(device), dfo=f"{policy.dfo.n_samples}x"
+                             f"{policy.dfo.n_iter}", **flat(r),
+                             speedup=r["eager"]["p50_ms"] / r["optimized"]["p50_ms"], max_abs_diff=diff))
+        report(out_rows[-1])
+    else:  # LSTM-GMM: one frame per call, state carried; no separate plain path
+        def step():
+            return policy.predict_action({k: v[:, -1:] for k, v in obs.items()})
+        r = interleaved({"optimized": step}, args.repeats, device)
+        out_rows.append(dict(kind="latency", policy=name, device=str(device), **flat(r)))
+        report(out_rows[-1])
+
+
+def flat(r: dict) -> dict:
+    return {f"{variant}_{k}": v for variant, d in r.items() for k, v in d.items() if k != "n"}
+
+
+# ------------------------------------------------------------------------------ training
+class ReferenceEMA:
+    """diffusion_policy's EMA update (per-parameter mul_ + add_), the training baseline."""
+
+    def __init__(self, ema: EMAModel):
+        self.ema = ema
+
+    @torch.no_grad()
+    def step(self, model):
+        e = self.ema
+        e.decay = e.get_decay(e.optimization_step)
+        for (_, ep), (_, p) in zip(e.averaged_model.named_parameters(), model.named_parameters()):
+            if p.requires_grad:
+                ep.mul_(e.decay).add_(p.detach(), alpha=1 - e.decay)
+            else:
+                ep.copy_(p)
+        for eb, b in zip(e.averaged_model.buffers(), model.buffers()):
+            eb.copy_(b)
+        e.optimization_step += 1
+
+
+def fused_available(device) -> bool:
+    try:
+        torch.optim.AdamW([torch.zeros(1, device=device, requires_grad=True)], fused=True)
+        return True
+    except (RuntimeError, TypeError):
+        return False
+
+
+def bench_training(name, spec, args, device, out_rows):
+    cls, kwargs, horizon, n_obs = spec
+    meta = kwargs["shape_meta"]
+    bs = args.train_batch
+    batch = synthetic_batch(meta, bs, horizon, device)
+    batch["obs"] = {k: v[:, :max(n_obs, 1)].contiguous() for k, v in batch["obs"].items()}
+    fused = fused_available(device)
+    variants = {"eager": dict(policy={}, fused=False, ema="reference"),
+                "optimized": dict(policy={}, fused=fused, ema="foreach")}
+    if args.bf16:
+        variants["optimized_bf16"] = dict(policy=dict(encoder_autocast="bfloat16", channels_last=True),
+                                          fused=fused, ema="foreach")
+    torch.manual_seed(0)
+    base = build(spec, batch, device)
+    states = {}
+    for vname, v in variants.items():
+        policy = base if vname == "eager" else build(spec, batch, device, **v["policy"])
+        if policy is not base:
+            policy.load_state_dict(base.state_dict())
+        policy.train()
+        opt = torch.optim.AdamW(policy.parameters(), lr=1e-4, weight_decay=1e-6, fused=v["fused"] or None)
+        ema = EMAModel(policy)
+        states[vname] = (policy, opt, ema if v["ema"] == "foreach" else ReferenceEMA(ema), ema)
+
+    def train_step(vname, seed=None):
+        policy, opt, ema_step, _ = states[vname]
+        if seed is not None:
+            torch.manual_seed(seed)
+        loss, _ = policy.compute_loss(batch)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        ema_step.step(policy)
+        return float(loss.detach())
+
+    # correctness: from identical weights, one step of each fp32 variant gives the same loss,
+    # weights and EMA (fused AdamW and foreach EMA are the same arithmetic, reordered)
+    losses = {v: train_step(v, seed=7) for v in variants}
+    p_eager = torch.cat([p.detach().flatten() for p in states["eager"][0].parameters()])
+    p_opt = torch.cat([p.detach().flatten() for p in states["optimized"][0].parameters()])
+    e_eager = torch.cat([p.flatten() for p in states["eager"][3].averaged_model.parameters()])
+    e_opt = torch.cat([p.flatten() for p in states["optimized"][3].averaged_model.parameters()])
+    check = dict(loss_diff=abs(losses["eager"] - losses["optimized"]),
+                 weight_max_abs_diff=float((p_eager - p_opt).abs().max()),
+                 ema_max_abs_diff=float((e_eager - e_opt).abs().max()))
+    if "optimized_bf16" in losses:
+        check["bf16_loss_rel_diff"] = abs(losses["optimized_bf16"] - losses["eager"]) / max(abs(losses["eager"]), 1e-9)
+    r = interleaved({v: (lambda v=v: train_step(v)) for v in variants}, args.train_steps, device, warmup=0)
+    row = dict(kind="train", policy=name, device=str(device), batch=bs, fused_adamw=fused, **flat(r), **check)
+    for v in variants:
+        row[f"{v}_samples_per_s"] = bs / (r[v]["p50_ms"] / 1e3)
+        if v != "eager":
+            row[f"{v}_speedup"] = r["eager"]["p50_ms"] / r[v]["p50_ms"]
+    out_rows.append(row)
+    report(row)
+    del states, base
+
+
+def report(row: dict) -> None:
+    head = f"[{row['kind']}] {row['policy']} on {row['device']}"
+    rest = ", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in row.items()
+                     if k not in ("kind", "policy", "device"))
+    print(f"{head}: {rest}", flush=True)
+
+
+def summary(rows: list[dict]) -> None:
+    print("\n==== summary (wall-clock p50 / p95 ms; speedup = eager p50 / optimized p50) ====")
+    for r in rows:
+        if r["kind"] == "latency":
+            tag = f"DDIM {r['ddim_steps']:>3}" if "ddim_steps" in r else r.get("dfo", "1 frame/call")
+            opt = f"optimized {r['optimized_p50_ms']:8.1f} / {r['optimized_p95_ms']:8.1f}"
+            if "eager_p50_ms" in r:
+                print(f"predict_action {r['policy']:<15} {r['device']:<5} {tag:<12} eager {r['eager_p50_ms']:8.1f} / "
+                      f"{r['eager_p95_ms']:8.1f}  {opt}  x{r['speedup']:.2f}  max|diff| {r['max_abs_diff']:.1e}")
+            else:
+                print(f"predict_action {r['policy']:<15} {r['device']:<5} {tag:<12} {opt}")
+        else:
+            line = (f"train step     {r['policy']:<15} {r['device']:<5} batch {r['batch']:<6} eager "
+                    f"{r['eager_p50_ms']:8.0f} ms ({r['eager_samples_per_s']:.1f}/s)  optimized "
+                    f"{r['optimized_p50_ms']:8.0f} ms ({r['optimized_samples_per_s']:.1f}/s) x{r['optimized_speedup']:.2f}")
+            if "optimized_bf16_p50_ms" in r:
+                line += (f"  +bf16 encoder {r['optimized_bf16_p50_ms']:8.0f} ms x{r['optimized_bf16_speedup']:.2f}"
+                         f" (loss rel diff {r['bf16_loss_rel_diff']:.1e})")
+            line += f"  weights max|diff| {r['weight_max_abs_diff']:.1e}"
+            print(line)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--policies", nargs="+", default=["diffusion_unet", "ibc_dfo", "lstm_gmm"],
+                    choices=["diffusion_unet", "ibc_dfo", "lstm_gmm"])
+    ap.add_argument("--setting", choices=sorted(SETTINGS), default="image",
+                    help="image: three 96^2 cameras; reference: diffusion_policy's two 96^2 cameras (crop 84)")
+    ap.add_argument("--ddim-steps", nargs="+", type=int, default=[8, 16, 32], help="DDIM steps swept (diffusion)")
+    ap.add_argument("--repeats", type=int, default=10, help="timed predict_action calls per variant")
+    ap.add_argument("--train-batch", type=int, default=32)
+    ap.add_argument("--train-steps", type=int, default=3, help="timed training steps per variant")
+    ap.add_argument("--no-train", action="store_true", help="skip the training-step benchmark")
+    ap.add_argument("--no-latency", action="store_true", help="skip the predict_action benchmark")
+    ap.add_argument("--no-bf16", dest="bf16", action="store_false",
+                    help="skip the mixed-precision (bf16 encoder) training variant")
+    ap.add_argument("--devices", nargs="+", default=None, help="cpu and/or cuda (default: cpu, plus cuda if present)")
+    ap.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
+    ap.add_argument("--small", action="store_true", help="tiny models and images (smoke test of the script)")
+    ap.add_argument("--json", type=Path, default=None, help="also write all figures to this JSON file")
+    args = ap.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    devices = args.devices or (["cpu"] + (["cuda"] if torch.cuda.is_available() else []))
+    for d in devices:
+        if d.startswith("cuda") and not torch.cuda.is_available():
+            ap.error(f"--devices {d}: CUDA is not available on this machine")
+    specs = policy_specs(args.setting, args.small)
+    print(f"setting={args.setting} cameras={SETTINGS[args.setting]['cameras']} threads={torch.get_num_threads()} "
+          f"devices={devices} torch={torch.__version__}", flush=True)
+    rows: list[dict] = []
+    for device in devices:
+        for name in args.policies:
+            if not args.no_latency:
+                bench_latency(name, specs[name], args, torch.device(device), rows)
+            if not args.no_train:
+                bench_training(name, specs[name], args, torch.device(device), rows)
+    summary(rows)
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=args.json.parent, suffix=".tmp")
+        with os.fdopen(fd, "w") as f:
+            json.dump({"setting": args.setting, "threads": torch.get_num_threads(), "rows": rows}, f, indent=1)
+        os.replace(tmp, args.json)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
