@@ -41,6 +41,20 @@ def time_cell(cell, n, seed=0):
     return (time.perf_counter() - t0) / n
 
 
+def jaw_close_time(cell) -> float:
+    import mujoco
+    from diffusion_policy.env.sim.dual_jaw_gripper import FINGER_STROKE_M
+    cell.reset(seed=0)
+    m, d = cell.model, cell.data
+    slide = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, "gripper0_right_right_outer_slide")
+    d.ctrl[cell._jaw_act[1]] = 1.0
+    t = 0.0
+    while d.qpos[m.jnt_qposadr[slide]] < 0.9 * FINGER_STROKE_M and t < 1.0:
+        mujoco.mj_step(m, d)
+        t += m.opt.timestep
+    return t
+
+
 def time_robosuite_default(exemplar, hw, n, cams_mj):
     from diffusion_policy.env.sim.carcass import load_exemplar
     from diffusion_policy.env.sim.task_env import ChicGraspEnv
@@ -72,6 +86,7 @@ def main(argv=None):
     n = args.steps
     print(f"control at 10 Hz, {n} steps per figure, exemplar {args.exemplar}; medians of a shared machine vary +-30 %")
     cell = make_sim_cell({"exemplar": args.exemplar, "cameras": []})
+    print(f"jaw close time in free air (90 % stroke): {1000 * jaw_close_time(cell):6.0f} ms")
     time_cell(cell, 5)
     phys = time_cell(cell, n)
     print(f"physics + control (no cameras):        {1000 * phys:7.1f} ms / control step")

@@ -138,6 +138,15 @@ def test_bad_config_is_one_clear_error():
         make_sim_cell({"camera_names": ["left_rgb"]})
 
 
+def test_config_from_hydra_dictconfig():
+    from omegaconf import OmegaConf
+    from diffusion_policy.env.sim import SimCellConfig
+    cfg = SimCellConfig.from_dict(OmegaConf.create({"exemplar": "chi_3", "cameras": ["left_rgb"],
+                                                    "image_hw": [84, 84], "carcass_overrides": {"mass_kg": 2.2}}))
+    assert cfg.cameras == ("left_rgb",) and list(cfg.image_hw) == [84, 84]
+    assert load_exemplar(cfg.exemplar, overrides=cfg.carcass_overrides).mass_kg == 2.2
+
+
 def test_exemplars_differ_and_heldout_exists():
     names = list_exemplars()
     assert {"chi_1", "chi_2", "chi_3"} <= set(names) and any(n.startswith("heldout") for n in names)
@@ -163,3 +172,18 @@ def test_exploding_state_is_unstable_physics():
     info = cell.info()
     assert info["failure_reason"] == "unstable_physics" and info["unstable_detail"]
     cell.close()
+
+
+def test_pneumatic_jaw_closes_in_about_0p1_to_0p2_s(cell):
+    from diffusion_policy.env.sim.dual_jaw_gripper import FINGER_STROKE_M
+    cell.reset(seed=0)
+    m, d = cell.model, cell.data
+    for act, jaw in zip(cell._jaw_act, ("left", "right")):
+        slide = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, f"gripper0_right_{jaw}_outer_slide")
+        adr = m.jnt_qposadr[slide]
+        d.ctrl[act] = 1.0  # valve to "close", in free air
+        t = 0.0
+        while d.qpos[adr] < 0.9 * FINGER_STROKE_M and t < 1.0:
+            mujoco.mj_step(m, d)
+            t += m.opt.timestep
+        assert 0.08 < t < 0.25, f"{jaw} jaw took {t:.3f} s to close"

@@ -81,6 +81,12 @@ class SimCellConfig:
             return cls()
         if isinstance(cfg, SimCellConfig):
             return cfg
+        try:  # Hydra/OmegaConf task configs: plain containers all the way down
+            from omegaconf import DictConfig, OmegaConf
+            if isinstance(cfg, DictConfig):
+                cfg = OmegaConf.to_container(cfg, resolve=True)
+        except ImportError:
+            pass
         cfg = dict(cfg)
         valid = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(cfg) - valid)
