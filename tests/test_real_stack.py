@@ -544,7 +544,9 @@ def test_sigterm_or_ctrl_c_stops_every_process_and_keeps_saved_episodes(tmp_path
                 break
         time.sleep(1.0)
         children = _children_of(proc.pid)
-        assert len(children) >= 3  # controller, camera, sim hardware (+ resource tracker)
+        assert proc.poll() is None, "demo_real exited early:\n" + "".join(lines)
+        # controller, camera, sim hardware, fake board (+ resource tracker)
+        assert len(children) >= 3, "".join(lines)
         if how == "sigterm":
             proc.send_signal(signal.SIGTERM)
         else:
