@@ -60,8 +60,8 @@ def make_store(path: Path, image: bool) -> Path:
         data = {"action": np.concatenate([pos, jaws], axis=1),
                 "robot_joint_pos": np.concatenate([pos, -pos], axis=1),
                 "robot_eef_pos": pos, "jaw_state": jaws,
-                "oracle_leg_keypoints": np.repeat(np.concatenate([goal, -goal])[None],
-                                                  EPISODE_LEN, 0)}
+                "oracle_left_leg_pos": np.repeat(goal[None], EPISODE_LEN, 0),
+                "oracle_right_leg_pos": np.repeat(-goal[None], EPISODE_LEN, 0)}
         if image:
             for key in ("eye_in_hand_rgb", "left_rgb", "right_rgb"):
                 data[key] = rng.integers(0, 255, (EPISODE_LEN, IMAGE_HW, IMAGE_HW, 3), np.uint8)
@@ -110,8 +110,10 @@ def step_records(run_dir: Path) -> list[dict]:
 def lowdim_obs(batch: int = 3, n_obs_steps: int = 2) -> dict:
     g = torch.Generator().manual_seed(1)
     return {"robot_joint_pos": 0.5 + 0.1 * torch.randn(batch, n_obs_steps, 6, generator=g),
+            "robot_eef_pos": 0.5 + 0.1 * torch.randn(batch, n_obs_steps, 3, generator=g),
             "jaw_state": torch.zeros(batch, n_obs_steps, 2),
-            "oracle_leg_keypoints": 0.1 * torch.randn(batch, n_obs_steps, 6, generator=g)}
+            "oracle_left_leg_pos": 0.1 * torch.randn(batch, n_obs_steps, 3, generator=g),
+            "oracle_right_leg_pos": 0.1 * torch.randn(batch, n_obs_steps, 3, generator=g)}
 
 
 # --------------------------------------------------------------------------------------------
@@ -145,13 +147,32 @@ def test_train_py_trains_and_checkpoint_loads(config, kind, stores, tmp_path):
     if kind == "lowdim":
         obs = lowdim_obs()
     else:
-        obs = {**{k: v for k, v in lowdim_obs().items() if k != "oracle_leg_keypoints"},
+        obs = {**{k: v for k, v in lowdim_obs().items()
+                  if k in ("robot_joint_pos", "jaw_state")},
                **{k: torch.rand(3, 2, 3, IMAGE_HW, IMAGE_HW)
                   for k in ("eye_in_hand_rgb", "left_rgb", "right_rgb")}}
     with torch.inference_mode():
         out = policy.predict_action(obs)
     assert out["action"].shape[0] == 3 and out["action"].shape[-1] == 5
     assert set(torch.unique(out["action"][..., 3:]).tolist()) <= {0.0, 1.0}
+
+
+@needs_diffusion
+def test_multirun_sweeps_seeds_into_separate_run_dirs(stores, tmp_path):
+    sweep = tmp_path / "sweep"
+    overrides = [f"task.dataset_path={stores['lowdim']}", f"hydra.sweep.dir={sweep}", *COMMON,
+                 *SMALL["diffusion_unet"], "training.num_epochs=1", "training.max_train_steps=2",
+                 "training.seed=0,1"]
+    proc = subprocess.run([sys.executable, "train.py", "-m",
+                           "--config-name=train_diffusion_unet_lowdim", *overrides],
+                          cwd=REPO, env=ENV, capture_output=True, text=True, timeout=240)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    seeds = []
+    for job in ("0", "1"):
+        ckpt = read_checkpoint(sweep / job / "checkpoints" / "latest.ckpt")
+        seeds.append(ckpt.config["training"]["seed"])
+        assert ckpt.state["global_step"] == 2
+    assert seeds == [0, 1]
 
 
 @needs_diffusion

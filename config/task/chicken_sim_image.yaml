@@ -23,4 +23,17 @@ dataset:
   seed: 42
   max_train_episodes: null  # "train on K demos" ablations
 
-env_runner: null
+# In-training rollouts (training.rollout_every epochs): seeded episodes per exemplar in the
+# simulated cell, driven by the hybrid controller. Seeds start far from the demos' seeds.
+env_runner:
+  _target_: diffusion_policy.env_runner.sim_runner.SimRunner
+  cell:
+    image_hw: [96, 96]   # cameras and their size follow shape_meta's rgb keys
+  exemplars: [chi_1, chi_2, chi_3]
+  n_episodes_per_exemplar: 10
+  seed: 100000
+  n_workers: 2
+  n_videos: 1            # MP4s per exemplar under <run dir>/rollouts/
+  shape_meta: ${task.shape_meta}
+  n_obs_steps: ${n_obs_steps}
+  progress: false

@@ -1,13 +1,15 @@
-# Simulated cell, low-dim observations: joint positions + jaw state + the sim's oracle leg
-# keypoints (sim-only keys, never needed by image policies).
+# Simulated cell, low-dim observations: joint and TCP positions + jaw state + the sim's oracle
+# leg grasp points (sim-only keys, never needed by image policies).
 name: chicken_sim_lowdim
 dataset_path: data/demos/chicken_sim.zarr
 
 shape_meta:
   obs:
     robot_joint_pos: {shape: [6], type: low_dim}
+    robot_eef_pos: {shape: [3], type: low_dim}        # TCP, base frame (the action's frame)
     jaw_state: {shape: [2], type: low_dim}
-    oracle_leg_keypoints: {shape: [6], type: low_dim}
+    oracle_left_leg_pos: {shape: [3], type: low_dim}   # leg grasp points, base frame
+    oracle_right_leg_pos: {shape: [3], type: low_dim}
   action: {shape: [5]}
 
 dataset:
@@ -21,4 +23,17 @@ dataset:
   seed: 42
   max_train_episodes: null
 
-env_runner: null
+# In-training rollouts (training.rollout_every epochs): seeded episodes per exemplar in the
+# simulated cell, driven by the hybrid controller. Seeds start far from the demos' seeds.
+env_runner:
+  _target_: diffusion_policy.env_runner.sim_runner.SimRunner
+  cell:
+    image_hw: [96, 96]   # cameras and their size follow shape_meta's rgb keys
+  exemplars: [chi_1, chi_2, chi_3]
+  n_episodes_per_exemplar: 10
+  seed: 100000
+  n_workers: 2
+  n_videos: 1            # MP4s per exemplar under <run dir>/rollouts/
+  shape_meta: ${task.shape_meta}
+  n_obs_steps: ${n_obs_steps}
+  progress: false

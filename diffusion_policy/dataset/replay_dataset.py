@@ -61,7 +61,8 @@ def validate_shape_meta(shape_meta: Mapping, store_path: str | Path) -> dict:
         if key not in available:
             raise DatasetConfigError(
                 f"{path}: shape_meta {what} key {key!r} is not in the store (data/ has "
-                f"{sorted(available)}); {fix}")
+                f"{sorted(available)}); remove {key!r} from the task's shape_meta.{what} or use "
+                f"a store recorded with it")
         if available[key] != expected_step_shape:
             raise DatasetConfigError(
                 f"{path}: data/{key} has per-step shape {list(available[key])} but shape_meta "
@@ -73,8 +74,7 @@ def validate_shape_meta(shape_meta: Mapping, store_path: str | Path) -> dict:
         if kind not in OBS_TYPES:
             raise DatasetConfigError(f"shape_meta.obs.{key}.type is {kind!r}; use one of "
                                      f"{OBS_TYPES}")
-        fix = (f"set shape_meta.obs.{key}.shape in the task config to match the store, or "
-               f"remove {key!r} from shape_meta.obs")
+        fix = f"set shape_meta.obs.{key}.shape in the task config to match the store"
         if kind == "rgb":
             if len(shape) != 3 or shape[0] != 3:
                 raise DatasetConfigError(f"shape_meta.obs.{key}.shape is {list(shape)}; an rgb "

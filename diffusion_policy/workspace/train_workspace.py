@@ -155,6 +155,9 @@ class TopKCheckpoints:
     def load_state_dict(self, state: Mapping) -> None:
         # A kill between saving a top-k file and publishing latest.ckpt can leave bookkeeping
         # that names a deleted file: keep only entries whose file still exists.
+        if (state.get("monitor_key"), state.get("mode")) != (self.monitor_key, self.mode):
+            self.entries = []  # ranked by another metric: start a fresh ranking
+            return
         self.entries = [dict(e) for e in state.get("entries", []) if Path(e["path"]).exists()]
 
 
