@@ -151,6 +151,8 @@ def test_prepare_launch_args():
         ["hydra.run.dir=x", "hydra.output_subdir=null", "hydra/job_logging=none"]
     with pytest.raises(LaunchError, match="hydra.run.dir"):
         prepare_launch_args(["a=1"], two0)
+    with pytest.raises(LaunchError, match="own clock"):
+        prepare_launch_args(["hydra.run.dir=data/outputs/${now:%H.%M.%S}"], two1)
     with pytest.raises(LaunchError, match="multirun"):
         prepare_launch_args(["-m", "hydra.run.dir=x"], two0)
 

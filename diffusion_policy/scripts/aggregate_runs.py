@@ -1,6 +1,6 @@
 """Aggregate a Hydra sweep of train.py runs into one table and one plot (mean ± std over seeds).
 
-    python -m diffusion_policy.scripts.aggregate_runs data/outputs/multirun/<date>/<time>_ablation_<task>
+    python -m diffusion_policy.scripts.aggregate_runs <sweep dir, e.g. data/outputs/multirun/...>
     python -m diffusion_policy.scripts.aggregate_runs <sweep dir> --metric val_loss
 
 A run is any folder under the sweep dir holding ``summary.json`` (written last, atomically, by the

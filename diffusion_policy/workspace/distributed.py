@@ -1,4 +1,4 @@
-"""Data-parallel training (DDP through accelerate) and mixed precision for the one training workspace.
+"""Data-parallel training (DDP through accelerate) and mixed precision for the one workspace.
 
 ``make_workspace`` returns the plain :class:`TrainWorkspace` for a single full-precision process
 and :class:`DistributedTrainWorkspace` under ``accelerate launch`` / ``torchrun`` or with
@@ -65,8 +65,13 @@ def prepare_launch_args(argv: Sequence[str], environ: Mapping[str, str] = os.env
                           f"launch one distributed run per command")
     if not any(a.startswith("hydra.run.dir=") for a in args):
         raise LaunchError(f"train.py was started as {world} processes (WORLD_SIZE={world}): all "
-                          f"ranks must share one run dir; add hydra.run.dir=data/outputs/<run name> "
-                          f"to the command line (the same on every rank)")
+                          f"ranks must share one run dir; add hydra.run.dir=data/outputs/<run "
+                          f"name> to the command line (the same on every rank)")
+    run_dir = next(a for a in args if a.startswith("hydra.run.dir="))
+    if "${now:" in run_dir:
+        raise LaunchError(f"{run_dir}: each rank would read its own clock; give every rank the "
+                          f"same literal dir, e.g. hydra.run.dir=data/outputs/$(date "
+                          f"+%Y.%m.%d/%H.%M.%S)_<name>")
     if launcher_rank(environ) > 0:
         if not any(a.startswith("hydra.output_subdir=") for a in args):
             args.append("hydra.output_subdir=null")
