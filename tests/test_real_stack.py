@@ -697,8 +697,7 @@ def test_realsense_process_streams_resized_global_time_frames_and_writes_full_re
         assert f["rgb"].shape == (20, 64, 64, 3) and f["rgb"].dtype == np.uint8
         assert abs(time.time() - f["timestamp"][-1]) < 0.5  # host clock (global time)
         assert np.median(np.diff(f["timestamp"])) == pytest.approx(1 / 30, abs=0.01)
-        h = cam.health()
-        assert not h["stale"] and h["dropped"] == 0
+        assert not cam.health()["stale"]
     finally:
         cam.stop()
     assert _wait_for(video.exists, 5.0)

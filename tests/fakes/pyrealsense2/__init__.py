@@ -4,9 +4,10 @@ Same names and call shapes as librealsense's Python binding (context/query_devic
 config.enable_device/enable_stream, pipeline.start -> profile -> device.first_color_sensor,
 sensor.supports/set_option, pipeline.try_wait_for_frames -> (ok, frameset), colour frame
 get_data/get_timestamp (ms)/get_frame_timestamp_domain/get_frame_number, pipeline.stop). Frames are
-synthetic (a moving gradient) paced at the configured fps; global-time stamps are host-clock ms
-once ``global_time_enabled`` is set, like the real camera. Environment knobs for tests:
-``FAKE_RS_SERIALS`` (comma-separated connected serials, default "111,222,333") and
+synthetic (a moving gradient) captured at the configured fps and stamped at capture; global-time
+stamps are host-clock ms once ``global_time_enabled`` is set, like the real camera; a consumer
+that falls behind loses frames (frame-number gaps), as with the real pipeline's small queue.
+Environment knobs for tests: ``FAKE_RS_SERIALS`` (comma-separated connected serials, default "111,222,333") and
 ``FAKE_RS_DROP_EVERY`` (skip every n-th frame number, default 0 = none).
 """
 import enum
@@ -146,6 +147,11 @@ class pipeline:
             return False, None
         if wait > 0:
             time.sleep(wait)
+        behind = int((time.monotonic() - self.t_next) / self.period)
+        if behind > 0:  # a slow consumer: the camera kept capturing, older frames are gone
+            self.t_next += behind * self.period
+            self.n += behind
+        t_capture = self.t_next
         self.t_next += self.period
         self.n += 1
         drop = int(os.environ.get("FAKE_RS_DROP_EVERY", "0"))
@@ -153,7 +159,9 @@ class pipeline:
             self.n += 1  # this frame number never reaches the host
         global_time = self.device.sensor.options.get(option.global_time_enabled, 0)
         domain = timestamp_domain.global_time if global_time else timestamp_domain.hardware_clock
-        t_ms = time.time() * 1000.0 if global_time else (time.monotonic() % 1e4) * 1000.0
+        # stamped at capture (a multiple of the frame period), not at delivery
+        t_wall = time.time() - (time.monotonic() - t_capture)
+        t_ms = t_wall * 1000.0 if global_time else (t_capture % 1e4) * 1000.0
         x = np.linspace(0, 255, self.w, dtype=np.float32)[None, :, None]
         img = np.broadcast_to((x + 4 * self.n) % 256, (self.h, self.w, 3)).astype(np.uint8)
         return True, _FrameSet(_ColorFrame(img, t_ms, domain, self.n))
