@@ -30,10 +30,10 @@ MATCH = [*COMMON, *SMALL["lstm_gmm"], "dataloader.batch_size=8", "dataloader.dro
          "training.num_epochs=2"]
 # float32 sums in another order (two half-batch means all-reduced vs one full-batch mean) differ
 # by ~1 ulp per step; measured |diff| <= 1e-6 on losses ~5 (2e-7 relative). 1e-5 relative keeps a
-# 50x margin and is far below what a real mismatch gives (a rank training only on its own half,
-# or other batches: > 1e-2).
+# 50x margin and is far below what a real mismatch gives: with the forward bypassing the DDP
+# wrapper (no gradient sync) the losses differ by 1.3e-4 relative within these 14 steps.
 LOSS_RTOL = 1e-5
-WEIGHT_ATOL = 1e-4
+WEIGHT_ATOL = 1e-6  # measured 1.5e-8
 
 
 @pytest.fixture(scope="module")
