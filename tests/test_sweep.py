@@ -30,10 +30,11 @@ def composed(config: str, overrides=(), hydra: bool = False):
         return compose(config_name=config, overrides=list(overrides), return_hydra_config=hydra)
 
 
+@pytest.mark.parametrize("obs", ["lowdim", "image"])
 @pytest.mark.parametrize("policy", POLICIES)
-def test_sweeping_method_carries_the_policys_own_train_config(policy):
-    swept = OmegaConf.to_container(composed("sweep_ablation", [f"method={policy}_lowdim"]))
-    direct = OmegaConf.to_container(composed(f"train_{policy}_lowdim"))
+def test_sweeping_method_carries_the_policys_own_train_config(policy, obs):
+    swept = OmegaConf.to_container(composed("sweep_ablation", [f"method={policy}_{obs}"]))
+    direct = OmegaConf.to_container(composed(f"train_{policy}_{obs}"))
     # the only differences: one evaluation at the end, and requeued jobs resume
     assert swept["training"].pop("rollout_every") == "${training.num_epochs}"
     assert swept["training"].pop("resume") is True
