@@ -77,12 +77,6 @@ def stores(tmp_path_factory):
             "image": make_store(root / "image.zarr", image=True)}
 
 
-def policy_available(group: str) -> bool:
-    return (CONFIG_DIR / "policy" / f"{group}.yaml").exists()
-
-
-needs_diffusion = pytest.mark.skipif(not policy_available("diffusion_unet"),
-                                     reason="config/policy/diffusion_unet.yaml not in the tree yet")
 
 
 def train(config: str, store: Path, run_dir: Path, *extra: str, check: bool = True,
@@ -125,9 +119,6 @@ CONFIGS = [("train_diffusion_unet_lowdim", "lowdim"), ("train_ibc_dfo_lowdim", "
 
 @pytest.mark.parametrize("config,kind", CONFIGS)
 def test_train_py_trains_and_checkpoint_loads(config, kind, stores, tmp_path):
-    group = config.removeprefix("train_").rsplit("_", 1)[0]
-    if not policy_available(group):
-        pytest.skip(f"config/policy/{group}.yaml not in the tree yet")
     run_dir = tmp_path / "run"
     proc = train(config, stores[kind], run_dir, "training.num_epochs=2")
     assert "training summary" in proc.stdout
@@ -157,7 +148,6 @@ def test_train_py_trains_and_checkpoint_loads(config, kind, stores, tmp_path):
     assert set(torch.unique(out["action"][..., 3:]).tolist()) <= {0.0, 1.0}
 
 
-@needs_diffusion
 def test_multirun_sweeps_seeds_into_separate_run_dirs(stores, tmp_path):
     sweep = tmp_path / "sweep"
     overrides = [f"task.dataset_path={stores['lowdim']}", f"hydra.sweep.dir={sweep}", *COMMON,
@@ -175,7 +165,6 @@ def test_multirun_sweeps_seeds_into_separate_run_dirs(stores, tmp_path):
     assert seeds == [0, 1]
 
 
-@needs_diffusion
 def test_train_py_help():
     proc = subprocess.run([sys.executable, "train.py", "--help"], cwd=REPO, env=ENV,
                           capture_output=True, text=True, timeout=120)
@@ -185,7 +174,6 @@ def test_train_py_help():
 # --------------------------------------------------------------------------------------------
 # save -> load, resume
 
-@needs_diffusion
 def test_load_policy_predicts_exactly_what_training_ended_with(stores, tmp_path):
     from hydra import compose, initialize_config_dir
 
@@ -220,7 +208,6 @@ def test_load_policy_predicts_exactly_what_training_ended_with(stores, tmp_path)
         load_policy(ckpt.path, overrides={"num_inference_stepz": 2})
 
 
-@needs_diffusion
 def test_resume_continues_step_count_and_loss_curve_exactly(stores, tmp_path):
     args = ("train_diffusion_unet_lowdim", stores["lowdim"])
     full, resumed = tmp_path / "full", tmp_path / "resumed"
@@ -352,7 +339,6 @@ def assert_one_line_error(proc, *needles):
         assert needle in lines[0], lines[0]
 
 
-@needs_diffusion
 def test_shape_mismatch_between_shape_meta_and_store_is_one_clear_error(stores, tmp_path):
     proc = train("train_diffusion_unet_lowdim", stores["lowdim"], tmp_path / "run",
                  "task.shape_meta.obs.robot_joint_pos.shape=[7]", check=False)
@@ -360,7 +346,6 @@ def test_shape_mismatch_between_shape_meta_and_store_is_one_clear_error(stores, 
                           "shape_meta")
 
 
-@needs_diffusion
 def test_missing_store_key_is_one_clear_error(stores, tmp_path):
     proc = train("train_diffusion_unet_lowdim", stores["lowdim"], tmp_path / "run",
                  "+task.shape_meta.obs.oracle_carcass_pose={shape:[7],type:low_dim}",
@@ -368,7 +353,6 @@ def test_missing_store_key_is_one_clear_error(stores, tmp_path):
     assert_one_line_error(proc, str(stores["lowdim"]), "oracle_carcass_pose", "not in the store")
 
 
-@needs_diffusion
 def test_unknown_config_key_is_refused_by_name(stores, tmp_path):
     proc = train("train_diffusion_unet_lowdim", stores["lowdim"], tmp_path / "run",
                  "training.num_epochz=3", check=False)

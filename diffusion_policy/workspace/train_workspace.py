@@ -109,6 +109,12 @@ def scalar_log(log: Mapping | None) -> dict[str, float]:
     return out
 
 
+def json_safe(record: Mapping) -> dict:
+    """NaN/inf -> None, so logs.jsonl and summary.json stay strict JSON."""
+    return {k: (None if isinstance(v, float) and not math.isfinite(v) else v)
+            for k, v in record.items()}
+
+
 def metric_slug(key: str) -> str:
     return key.replace("/", "_")
 
@@ -186,7 +192,7 @@ class JsonLinesLog:
         if self._f is None:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             self._f = open(self.path, "a", buffering=1)
-        self._f.write(json.dumps(record) + "\n")
+        self._f.write(json.dumps(json_safe(record)) + "\n")
         self._f.flush()
 
     def close(self) -> None:
@@ -583,8 +589,8 @@ class TrainWorkspace:
             "output_dir": str(self.output_dir),
             "epochs": self.epoch, "global_step": self.global_step,
             "wall_time_s": round(wall_s, 2),
-            "last_metrics": {k: v for k, v in last_metrics.items()
-                             if isinstance(v, (int, float, str))},
+            "last_metrics": json_safe({k: v for k, v in last_metrics.items()
+                                       if isinstance(v, (int, float, str))}),
             "latest_checkpoint": str(self.checkpoint_dir / self.LATEST),
             "best_checkpoint": best["path"] if best else None,
             "best_" + metric_slug(self.topk.monitor_key): best["value"] if best else None,
