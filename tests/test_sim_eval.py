@@ -20,6 +20,12 @@ from diffusion_policy.common import eval_report
 from diffusion_policy.common.replay_buffer import ReplayBuffer
 from diffusion_policy.common.sampler import SequenceSampler
 
+from diffusion_policy.env_runner.sim_runner import preload_torch_extensions
+
+# Tests below build simulated cells in this process; triton (pulled in by diffusers) segfaults
+# when first imported after MuJoCo made an EGL context, so load it at collection time.
+preload_torch_extensions()
+
 REPO = Path(__file__).resolve().parents[1]
 FAKE_FACTORY = "kinematic_fake_cell:make_fake_cell"
 
@@ -376,6 +382,11 @@ def test_generate_sim_demos_real_cell_store_loads(tmp_path, capsys):
     rb = ReplayBuffer.create_from_path(store, mode="r")
     assert rb.n_episodes == 3 and rb.episode_meta(2)["exemplar"] == "chi_1"
     assert rb.episode_meta(2)["seed"] > rb.episode_meta(0)["seed"]
+    # appending other cameras to it is refused before anything runs
+    capsys.readouterr()
+    assert main(["--n", "1", "-o", str(store), "--cameras", "left_rgb", "--image-size", "32",
+                 "--no-progress"]) == 2
+    assert "appending needs the same --cameras" in capsys.readouterr().err
 
 
 def test_eval_sim_scripted_real_cell_writes_report(tmp_path):
@@ -421,33 +432,42 @@ def test_cli_bad_input_is_one_line(tmp_path):
         assert h.returncode == 0 and "usage" in h.stdout
 
 
-def test_eval_sim_checkpoint_loads_in_workers(tmp_path):
-    """A real (tiny, untrained) diffusion-policy checkpoint through eval_sim.py --checkpoint, on
-    the kinematic fake so the untrained policy's timeouts stay short."""
+def tiny_checkpoint(path, shape_meta, **policy_kw):
+    """A real (tiny, untrained) diffusion-policy checkpoint as train.py writes it."""
     from diffusion_policy.common.checkpoint import save_checkpoint
-    from diffusion_policy.common.normalizer import LinearNormalizer
+    from diffusion_policy.common.normalizer import LinearNormalizer, SingleFieldLinearNormalizer
     from diffusion_policy.policy.diffusion_unet import DiffusionUnetPolicy
 
+    policy_cfg = dict(_target_="diffusion_policy.policy.diffusion_unet.DiffusionUnetPolicy",
+                      shape_meta=shape_meta, horizon=8, n_obs_steps=2, n_action_steps=4,
+                      num_inference_steps=2, down_dims=[16, 32], diffusion_step_embed_dim=16,
+                      crop_shape=None, **policy_kw)
+    policy = DiffusionUnetPolicy(**{k: v for k, v in policy_cfg.items() if k != "_target_"})
+    g = torch.Generator().manual_seed(0)
+    data = {k: torch.randn(64, v["shape"][0], generator=g) * 0.1 + 0.5
+            for k, v in shape_meta["obs"].items() if v["type"] == "low_dim"}
+    data["action"] = torch.cat([torch.rand(64, 3, generator=g), torch.randint(0, 2, (64, 2),
+                                                                              generator=g)], 1)
+    normalizer = LinearNormalizer()
+    normalizer.fit(data, fixed_ranges={"action": {3: (0, 1), 4: (0, 1)}})
+    for k, v in shape_meta["obs"].items():
+        if v["type"] == "rgb":
+            normalizer[k] = SingleFieldLinearNormalizer.create_image()
+    policy.set_normalizer(normalizer)
+    ckpt = save_checkpoint(path, model_state=policy.state_dict(),
+                           config={"policy": policy_cfg, "n_obs_steps": 2})
+    return ckpt, policy
+
+
+def test_eval_sim_checkpoint_loads_in_workers(tmp_path):
+    """A checkpoint through eval_sim.py --checkpoint, on the kinematic fake so the untrained
+    policy's timeouts stay short; then a live Policy object shipped to two workers."""
     shape_meta = {"obs": {"robot_eef_pos": {"shape": [3], "type": "low_dim"},
                           "jaw_state": {"shape": [2], "type": "low_dim"},
                           "oracle_left_leg_pos": {"shape": [3], "type": "low_dim"},
                           "oracle_right_leg_pos": {"shape": [3], "type": "low_dim"}},
                   "action": {"shape": [5]}}
-    policy_cfg = dict(_target_="diffusion_policy.policy.diffusion_unet.DiffusionUnetPolicy",
-                      shape_meta=shape_meta, horizon=8, n_obs_steps=2, n_action_steps=4,
-                      num_inference_steps=2, down_dims=[16, 32], diffusion_step_embed_dim=16,
-                      crop_shape=None)
-    policy = DiffusionUnetPolicy(**{k: v for k, v in policy_cfg.items() if k != "_target_"})
-    g = torch.Generator().manual_seed(0)
-    data = {k: torch.randn(64, v["shape"][0], generator=g) * 0.1 + 0.5
-            for k, v in shape_meta["obs"].items()}
-    data["action"] = torch.cat([torch.rand(64, 3, generator=g), torch.randint(0, 2, (64, 2),
-                                                                              generator=g)], 1)
-    normalizer = LinearNormalizer()
-    normalizer.fit(data, fixed_ranges={"action": {3: (0, 1), 4: (0, 1)}})
-    policy.set_normalizer(normalizer)
-    ckpt = save_checkpoint(tmp_path / "tiny.ckpt", model_state=policy.state_dict(),
-                           config={"policy": policy_cfg, "n_obs_steps": 2})
+    ckpt, policy = tiny_checkpoint(tmp_path / "tiny.ckpt", shape_meta)
     out_dir = tmp_path / "eval"
     env = {**os.environ, "PYTHONPATH": str(REPO / "tests")}
     proc = subprocess.run(
@@ -531,3 +551,28 @@ def test_generate_sim_demos_ctrl_c_keeps_written_demos(tmp_path):
     assert [m["exemplar"] for m in rb.episodes_meta] == ["chi_1"] * rb.n_episodes
     seeds = [m["seed"] for m in rb.episodes_meta]
     assert seeds == sorted(seeds)
+
+
+def test_eval_sim_image_checkpoint_on_the_real_cell(tmp_path):
+    """An image policy on the real cell: cameras follow shape_meta, and loading the policy
+    stack around MuJoCo's EGL context does not crash (triton import order)."""
+    shape_meta = {"obs": {"eye_in_hand_rgb": {"shape": [3, 32, 32], "type": "rgb"},
+                          "robot_joint_pos": {"shape": [6], "type": "low_dim"},
+                          "jaw_state": {"shape": [2], "type": "low_dim"}},
+                  "action": {"shape": [5]}}
+    ckpt, _ = tiny_checkpoint(tmp_path / "img.ckpt", shape_meta, num_keypoints=8,
+                              feature_dim=16)
+    out_dir = tmp_path / "eval"
+    proc = subprocess.run(
+        [sys.executable, "eval_sim.py", "--checkpoint", str(ckpt), "--n", "1", "--exemplars",
+         "chi_1", "--workers", "1", "--max-pick-time", "0.5", "--device", "cpu", "-o",
+         str(out_dir), "--no-progress"],
+        capture_output=True, text=True, cwd=REPO, env={**os.environ, "MUJOCO_GL": "egl"},
+        timeout=400)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    res = json.loads((out_dir / "results.json").read_text())
+    assert res["metadata"]["cell"]["cameras"] == ["eye_in_hand_rgb"]
+    assert res["metadata"]["cell"]["image_hw"] == [32, 32]
+    (episode,) = res["episodes"]
+    assert episode["n_pick_steps"] == 5 and episode["failure_reason"] in ("timeout",
+                                                                          "unstable_physics")

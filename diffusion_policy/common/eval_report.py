@@ -356,8 +356,9 @@ def plot_failure_reasons(rows: list[dict], path: Path) -> None:
 def plot_jaw_timeline(timelines: list[Mapping[str, Any]], path: Path) -> None:
     """Paper Fig. 5: commanded and applied g_L / g_R over time, one row per episode.
 
-    Each timeline dict: ``label``, ``commanded_t`` (N,), ``commanded`` (N, 2), ``applied_t`` (M,),
-    ``applied`` (M, 2), optional ``grasp_t`` (stable-grasp switch time, s).
+    Each timeline dict: ``label``, ``commanded_t`` (N,), ``commanded`` (N, 2) (stamped at the end
+    of the control period they command), ``applied_t`` (M,), ``applied`` (M, 2) (jaw state
+    sampled at those times), optional ``grasp_t`` (stable-grasp switch time, s).
     """
     plt = _pyplot()
     n = max(len(timelines), 1)
@@ -367,7 +368,8 @@ def plot_jaw_timeline(timelines: list[Mapping[str, Any]], path: Path) -> None:
             ct, c = np.asarray(tl["commanded_t"], float), np.asarray(tl["commanded"], float)
             at, a = np.asarray(tl["applied_t"], float), np.asarray(tl["applied"], float)
             if len(ct):
-                ax.step(ct, c[:, j], where="post", color="tab:orange", lw=1.5, label="commanded")
+                # a command stamped t is the target over the control period ending at t
+                ax.step(ct, c[:, j], where="pre", color="tab:orange", lw=1.5, label="commanded")
             if len(at):
                 ax.plot(at, a[:, j], color="tab:blue", lw=1.0, alpha=0.8, label="applied")
             if tl.get("grasp_t") is not None:

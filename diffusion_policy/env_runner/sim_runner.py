@@ -196,6 +196,14 @@ class WorkerSpec:
     torch_threads: int = 1
 
 
+def preload_torch_extensions() -> None:
+    """Import triton (when installed) now: imported after an EGL context exists, it segfaults."""
+    try:
+        import triton  # noqa: F401
+    except Exception:  # noqa: BLE001 - absent or broken triton: torch runs without it
+        pass
+
+
 def _last_frame(obs: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
     return {k: np.array(v[-1]) for k, v in obs.items()}
 
@@ -229,10 +237,15 @@ class EpisodeWorker:
         from diffusion_policy.control.hybrid import HybridController
 
         self.spec = spec
+        if spec.agent.kind in ("checkpoint", "policy"):
+            # Loading triton (diffusers imports it) after MuJoCo has made its EGL context
+            # segfaults; load the policy stack before the cell exists.
+            preload_torch_extensions()
+        agent = build_agent(spec.agent) if spec.agent.kind != "scripted" else None
         factory = import_object(spec.cell_factory)
         self.cell = factory(dict(spec.cell_cfg))
         self.controller = HybridController(self.cell, **dict(spec.controller_cfg))
-        self.agent = build_agent(spec.agent, self.cell)
+        self.agent = agent if agent is not None else build_agent(spec.agent, self.cell)
 
     def run(self, task: EpisodeTask) -> dict:
         recorder = StepRecorder() if task.record_steps else None
@@ -542,7 +555,8 @@ class SimRunner:
                repr(sorted(self.controller_cfg.items())))
         if self._local is None or self._local[0] != key:
             self._local = (key, EpisodeWorker(spec))
-        else:
+        else:  # same cell, new agent (the policy of this training epoch)
+            self._local[1].spec = spec
             self._local[1].agent = build_agent(agent, self._local[1].cell)
         return EpisodePool(spec, 0, reuse_worker=self._local[1])
 
@@ -557,6 +571,8 @@ class SimRunner:
         at once). With ``stop_on_interrupt``, Ctrl-C stops the workers and returns what was done.
         """
         agent = self.agent_spec(policy)
+        if agent.kind in ("checkpoint", "policy"):
+            preload_torch_extensions()  # before this process's first EGL context (see above)
         validate_exemplars(self.exemplars, self.cell_factory, self.cell_config_for(agent))
         method = method or self.method_name or agent.method_name
         vdir = Path(video_dir) if video_dir is not None else (

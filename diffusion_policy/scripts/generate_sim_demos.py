@@ -251,6 +251,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (ReplayBufferError, ValueError, FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    if rb.n_episodes:
+        have = sorted(k for k in rb.keys() if k in RGB_KEYS)
+        sizes = {tuple(rb[k].shape[1:3]) for k in have}
+        want = (args.image_size, args.image_size)
+        if have != sorted(args.cameras) or (sizes and sizes != {want}):
+            print(f"error: {out} holds cameras {have or 'none'} at {sorted(sizes) or '-'}; "
+                  f"appending needs the same --cameras and --image-size (asked for "
+                  f"{sorted(args.cameras) or 'none'} at {want}), or write a new store with -o",
+                  file=sys.stderr)
+            return 2
     n_before = rb.n_episodes
     quota = split_quota(args.n, args.exemplars)
     max_attempts = args.max_attempts or max(2 * max(quota.values()) + 10, 1)
