@@ -89,7 +89,7 @@ def _shackle_xml(geom: CellGeometry) -> str:
             prongs.append(f'<geom name="shackle_{side}_prong{k}" type="box" size="0.035 0.008 0.004" '
                           f'pos="{fmt([-0.01, yc, 0])}" rgba="0.75 0.75 0.8 1" group="1" friction="0.6 0.005 0.0001"/>')
             # flared mouth guides a swinging leg into the slot
-            ang = sgn * np.deg2rad(35)
+            ang = -sgn * np.deg2rad(35)  # the mouth end splays outwards: a funnel into the slot
             prongs.append(f'<geom name="shackle_{side}_flare{k}" type="box" size="0.02 0.004 0.004" '
                           f'pos="{fmt([-0.06, yc + sgn * 0.006, 0])}" quat="{fmt([np.cos(ang / 2), 0, 0, np.sin(ang / 2)])}" '
                           f'rgba="0.75 0.75 0.8 1" group="1"/>')
