@@ -35,7 +35,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--exemplars", default=",".join(DEFAULT_EXEMPLARS),
                    help="comma-separated carcass exemplars")
     p.add_argument("--seed", type=int, default=DEFAULT_EVAL_SEED,
-                   help="seed of episode 0 (episode i uses seed + i; demos use 0, 1, ...)")
+                   help="seed of episode 0 of every exemplar (episode i uses seed + i; the demo "
+                        "generator uses seeds below 100000)")
     p.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1),
                    help="parallel processes (1 = in this process)")
     p.add_argument("-o", "--output", help="output directory (default data/outputs/eval/"
