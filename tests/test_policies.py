@@ -378,7 +378,7 @@ def test_policy_config_group_instantiates(name, steps, overrides):
     root = OmegaConf.create({"shape_meta": IMAGE_META, "horizon": horizon, "n_obs_steps": n_obs,
                              "n_action_steps": n_act, "policy": policy_cfg})
     root.policy = OmegaConf.merge(root.policy, overrides)
-    policy = instantiate(root.policy)
+    policy = instantiate(root.policy).to(torch.device("cpu"))  # the workspace moves it to its device
     assert isinstance(policy, Policy)
     batch = synthetic_batch(IMAGE_META, batch_size=2, steps=horizon)
     policy.set_normalizer(fit_normalizer(batch, IMAGE_META))
