@@ -463,7 +463,10 @@ class TrainWorkspace:
             if n_mse_batches < int(t.action_mse_batches):
                 policy.reset()
                 pred = policy.predict_action(batch["obs"])["action_pred"]
-                gt = batch["action"][:, :pred.shape[1]]
+                # where action_pred sits in the sample (0 for diffusion, n_obs_steps - 1 for
+                # IBC and LSTM-GMM, which predict from the last observation frame on)
+                off = int(getattr(policy, "action_pred_offset", 0))
+                gt = batch["action"][:, off:off + pred.shape[1]]
                 err = (pred - gt) ** 2
                 sq_err.append(float(err.mean()))
                 pos_err.append(float(err[..., :3].mean()))
