@@ -250,7 +250,9 @@ def test_bad_input_errors_name_path_key_and_fix(tmp_path):
         rb.add_episode({"action": np.zeros((4, 5), np.float32), "x": np.zeros(4)})
     with pytest.raises(KeyError, match="no key 'nope'"):
         rb["nope"]
-    with pytest.raises(ReplayBufferError, match=r"no key\(s\) \['nope'\]"):
-        ReplayBuffer.copy_from_path(bad, keys=["action", "nope"])
+    good = tmp_path / "good.zarr"
+    ReplayBuffer.create_empty_zarr(good).add_episode(make_episode(0))
+    with pytest.raises(ReplayBufferError, match=r"good\.zarr: no key\(s\) \['nope'\]"):
+        ReplayBuffer.copy_from_path(good, keys=["action", "nope"])
     with pytest.raises(ReplayBufferError, match="already exists"):
         ReplayBuffer.create_empty_zarr(bad)
