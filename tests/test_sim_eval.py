@@ -20,7 +20,7 @@ from diffusion_policy.common import eval_report
 from diffusion_policy.common.replay_buffer import ReplayBuffer
 from diffusion_policy.common.sampler import SequenceSampler
 
-from diffusion_policy.env_runner.sim_runner import preload_torch_extensions
+from diffusion_policy.common.preload import preload_torch_extensions
 
 # Tests below build simulated cells in this process; triton (pulled in by diffusers) segfaults
 # when first imported after MuJoCo made an EGL context, so load it at collection time.

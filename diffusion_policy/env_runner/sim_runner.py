@@ -22,6 +22,8 @@ from typing import Any, Callable, Iterable, Mapping, Sequence
 
 import numpy as np
 
+from diffusion_policy.common.preload import preload_torch_extensions
+
 DEFAULT_EXEMPLARS = ("chi_1", "chi_2", "chi_3")
 DEFAULT_CELL_FACTORY = "diffusion_policy.env.sim:make_sim_cell"
 DEFAULT_EVAL_SEED = 100_000  # demos default to seed 0: evaluation starts far from the training seeds
@@ -196,12 +198,6 @@ class WorkerSpec:
     torch_threads: int = 1
 
 
-def preload_torch_extensions() -> None:
-    """Import triton (when installed) now: imported after an EGL context exists, it segfaults."""
-    try:
-        import triton  # noqa: F401
-    except Exception:  # noqa: BLE001 - absent or broken triton: torch runs without it
-        pass
 
 
 def _last_frame(obs: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
