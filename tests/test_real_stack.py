@@ -587,7 +587,8 @@ def test_scripts_have_help(script):
     assert proc.returncode == 0 and "robot" in proc.stdout
 
 
-@pytest.mark.slow  # trains a tiny policy first (~70 s on 2 cores)
+# Trains a tiny policy first: ~30 s on an idle 2-core machine (~70 s under load), so it stays
+# in the default run: it is the one test of the whole real stack from demos to a rollout.
 def test_eval_real_on_sim_runs_one_labelled_trial_from_a_trained_checkpoint(demo_store, tmp_path):
     """train.py on the demo_real store (unchanged), then eval_real.py robot=sim for one trial."""
     run = tmp_path / "train"
