@@ -117,7 +117,7 @@ class SimCellConfig:
         return RehangConfig(shackle_pos_m=tuple(self.shackle_pos_m), transfer_z_m=float(self.shackle_pos_m[2]),
                             approach_offset_m=(0.12 * self.shackle_mouth_dir_x, 0.0, 0.0), hook_clearance_m=0.0,
                             lift_m=0.12, withdraw_up_m=0.08, max_speed_mps=0.25, max_accel_mps2=0.3,
-                            release_dwell_s=0.8)
+                            release_dwell_s=1.5)
 
     def action_space(self) -> ActionSpaceConfig:
         return ActionSpaceConfig(tuple(self.workspace_low_m), tuple(self.workspace_high_m), self.max_step_m,
