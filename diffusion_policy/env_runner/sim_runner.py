@@ -8,6 +8,7 @@ seed gives the same records whatever the number of workers. It never writes demo
 from __future__ import annotations
 
 import collections
+import contextlib
 import copy
 import dataclasses
 import datetime as _dt
@@ -23,6 +24,23 @@ from typing import Any, Callable, Iterable, Mapping, Sequence
 import numpy as np
 
 from diffusion_policy.common.preload import preload_torch_extensions
+
+@contextlib.contextmanager
+def _sigint_deferred():
+    """Hold Ctrl-C (SIGINT) until the block is done; it is delivered right after."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread() or \
+            not hasattr(signal, "pthread_sigmask"):
+        yield
+        return
+    signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
+
 
 DEFAULT_EXEMPLARS = ("chi_1", "chi_2", "chi_3")
 DEFAULT_CELL_FACTORY = "diffusion_policy.env.sim:make_sim_cell"
@@ -584,9 +602,10 @@ class SimRunner:
                 for out in it:
                     record = out["record"]
                     record["method"] = method
-                    records.append(record)
-                    if on_record is not None:
-                        on_record(record)
+                    with _sigint_deferred():  # reported and logged episodes stay the same set
+                        records.append(record)
+                        if on_record is not None:
+                            on_record(record)
                     n_ok += bool(record.get("success"))
                     if out.get("video_path"):
                         videos.append(out["video_path"])
