@@ -12,7 +12,6 @@ and reported by ``info()``; the cell never decides success (the operator labels 
 from __future__ import annotations
 
 import collections
-import dataclasses
 import logging
 import threading
 import time
@@ -21,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from diffusion_policy.common.config import dataclass_from_dict
 from diffusion_policy.action import JAWS, POS, RehangConfig, binarize_jaws
 from diffusion_policy.env.base import RGB_KEYS
 from diffusion_policy.env.real.realsense import (CameraConfig, CameraProcess, RealSenseSource,
@@ -58,12 +58,7 @@ class RealCellConfig:
 
     @classmethod
     def from_dict(cls, d) -> "RealCellConfig":
-        d = dict(d or {})
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - names)
-        if unknown:
-            raise ValueError(f"cell config: unknown key(s) {unknown}; known: {sorted(names)}")
-        cfg = cls(**d)
+        cfg = dataclass_from_dict(cls, d, "cell config")
         if cfg.robot not in ("real", "sim"):
             raise ValueError(f"cell.robot={cfg.robot!r}: use real or sim")
         if cfg.n_obs_steps < 1 or not 1 <= cfg.control_hz <= 100:

@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from diffusion_policy.common.config import dataclass_from_dict
 from diffusion_policy.common.shm_ring import SharedCommandQueue, SharedRing, make_specs
 from diffusion_policy.env.real.process_utils import ParentWatch, StopOnSignal, die_with_parent
 from diffusion_policy.env.real.ur10e_controller import (SIM_STATE_SPECS, SIM_TARGET_SPECS,
@@ -50,14 +51,7 @@ class SimHardwareConfig:
 
     @classmethod
     def from_dict(cls, d: dict | None) -> "SimHardwareConfig":
-        d = dict(d or {})
-        import dataclasses
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - names)
-        if unknown:
-            raise ValueError(f"sim_hardware config: unknown key(s) {unknown}; known: "
-                             f"{sorted(names)}")
-        return cls(**d)
+        return dataclass_from_dict(cls, d, "sim_hardware config")
 
 
 @dataclass(frozen=True)

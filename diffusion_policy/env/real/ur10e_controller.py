@@ -9,7 +9,6 @@ leaves through a shared-memory ring.
 """
 from __future__ import annotations
 
-import dataclasses
 import logging
 import math
 import multiprocessing as mp
@@ -23,6 +22,7 @@ from typing import Any, Protocol, Sequence
 import numpy as np
 
 from diffusion_policy.action import WorkspaceBox
+from diffusion_policy.common.config import dataclass_from_dict
 from diffusion_policy.common.shm_ring import (QueueFull, RingHandle, SharedCommandQueue,
                                               SharedRing, make_specs)
 from diffusion_policy.env.real.process_utils import (Pacer, ParentWatch, StopOnSignal,
@@ -81,12 +81,7 @@ class RobotConfig:
 
     @classmethod
     def from_dict(cls, d: dict | None) -> "RobotConfig":
-        d = dict(d or {})
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - names)
-        if unknown:
-            raise ValueError(f"robot config: unknown key(s) {unknown}; known: {sorted(names)}")
-        cfg = cls(**d)
+        cfg = dataclass_from_dict(cls, d, "robot config")
         cfg.validate()
         return cfg
 

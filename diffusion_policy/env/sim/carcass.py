@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 import yaml
 
+from ...common.config import check_keys
 from .mjcf import fmt
 
 CARCASS_DIR_ENV = "CHICGRASP_CARCASS_DIR"
@@ -113,9 +114,7 @@ def load_exemplar(name_or_path: str, carcass_dir: str | Path | None = None,
     if not isinstance(raw, dict):
         raise ValueError(f"{path}: expected a mapping of carcass fields")
     raw = {**raw, **(overrides or {})}
-    unknown = sorted(set(raw) - _SPEC_FIELDS)
-    if unknown:
-        raise ValueError(f"{path}: unknown key(s) {', '.join(unknown)}; valid keys: {', '.join(sorted(_SPEC_FIELDS))}")
+    check_keys(raw, _SPEC_FIELDS, str(path))
     raw.setdefault("name", path.stem)
     for k, v in list(raw.items()):
         if isinstance(v, list):

@@ -34,6 +34,7 @@ from typing import Any, Sequence
 import mujoco
 import numpy as np
 
+from ...common.config import dataclass_from_dict
 from ...action import ActionSpaceConfig, RehangConfig, WorkspaceBox, binarize_jaws
 from ..base import FAILURE_REASONS, RGB_KEYS
 from .carcass import CarcassEpisode, CarcassSpec, LEG_SIDES, leg_geometry, load_exemplar, sample_episode
@@ -81,19 +82,7 @@ class SimCellConfig:
             return cls()
         if isinstance(cfg, SimCellConfig):
             return cfg
-        try:  # Hydra/OmegaConf task configs: plain containers all the way down
-            from omegaconf import DictConfig, OmegaConf
-            if isinstance(cfg, DictConfig):
-                cfg = OmegaConf.to_container(cfg, resolve=True)
-        except ImportError:
-            pass
-        cfg = dict(cfg)
-        valid = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(cfg) - valid)
-        if unknown:
-            raise ValueError(f"sim cell config: unknown key(s) {', '.join(unknown)}; valid keys: "
-                             f"{', '.join(sorted(valid))}")
-        out = cls(**cfg)
+        out = dataclass_from_dict(cls, cfg, "sim cell config")  # also Hydra/OmegaConf nodes
         out.cameras = tuple(out.cameras)
         bad = [c for c in out.cameras if c not in CAMERA_KEYS]
         if bad:
