@@ -52,6 +52,10 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="square camera size (default: the policy's shape_meta, else 96)")
     p.add_argument("--max-pick-time", type=float, default=None, metavar="S",
                    help="pick-phase budget in cell seconds before 'timeout' (controller default 30)")
+    p.add_argument("--set", dest="policy_overrides", action="append", default=[],
+                   metavar="KEY=VALUE",
+                   help="replace a key of the checkpoint's policy config at load (repeatable; "
+                        "YAML values), e.g. --set n_action_steps=4 --set num_inference_steps=8")
     p.add_argument("--timelines", type=int, default=2,
                    help="episodes per exemplar drawn in the jaw-state timeline figure")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -68,6 +72,17 @@ def parse_args(argv=None) -> argparse.Namespace:
         bad = [c for c in args.cameras if c not in RGB_KEYS]
         if bad:
             p.error(f"--cameras: unknown camera(s) {bad}; choose from {', '.join(RGB_KEYS)}")
+    overrides = {}
+    for item in args.policy_overrides:
+        key, eq, value = item.partition("=")
+        if not eq or not key.strip():
+            p.error(f"--set {item!r}: use KEY=VALUE, e.g. --set n_action_steps=4")
+        import yaml
+
+        overrides[key.strip()] = yaml.safe_load(value)
+    if overrides and args.checkpoint is None:
+        p.error("--set changes a checkpoint's policy config; it needs --checkpoint")
+    args.policy_overrides = overrides
     if args.policy is not None:
         from diffusion_policy.env_runner.sim_runner import expert_styles
 
@@ -125,7 +140,7 @@ def main(argv=None) -> int:
                                    if args.max_pick_time else None),
                        **({"cell_factory": args.cell_factory} if args.cell_factory else {}))
     try:
-        agent = runner.agent_spec(target)
+        agent = runner.agent_spec(target, policy_overrides=args.policy_overrides)
     except (FileNotFoundError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -165,7 +180,7 @@ def main(argv=None) -> int:
     metadata = dict(
         command=" ".join(["eval_sim.py"] + list(sys.argv[1:] if argv is None else argv)),
         checkpoint=args.checkpoint, policy=args.policy, method=name, exemplars=args.exemplars,
-        n_per_exemplar=args.n, seed=args.seed, workers=args.workers, device=device,
+        policy_overrides=args.policy_overrides, n_per_exemplar=args.n, seed=args.seed, workers=args.workers, device=device,
         cell=runner.cell_config_for(agent), wall_time_s=wall, interrupted=res["interrupted"],
         finished_at=_dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
         videos=[os.path.relpath(v, out) for v in res["videos"]])

@@ -157,6 +157,8 @@ class KinematicFakeCell:
         if self.include_oracle:
             f["oracle_left_leg_pos"] = self.legs[0].astype(np.float32)
             f["oracle_right_leg_pos"] = self.legs[1].astype(np.float32)
+            f["oracle_left_leg_from_tcp"] = (self.legs[0] - self.eef).astype(np.float32)
+            f["oracle_right_leg_from_tcp"] = (self.legs[1] - self.eef).astype(np.float32)
         f["timestamp"] = np.float64(self.t)
         self._frames.append(f)
         del self._frames[:-self.n_obs_steps]

@@ -496,6 +496,32 @@ def test_eval_sim_checkpoint_loads_in_workers(tmp_path):
     assert all(torch.equal(before[k], v) for k, v in policy.state_dict().items())
 
 
+def test_policy_overrides_reach_the_loaded_policy(tmp_path):
+    """eval_sim --set KEY=VALUE: the checkpoint's policy is rebuilt with the override (checked
+    on the chunk the agent returns); an unknown key is one line and exit code 2."""
+    from diffusion_policy.env_runner.sim_runner import AgentSpec, SimRunner, build_agent
+
+    shape_meta = {"obs": {"robot_eef_pos": {"shape": [3], "type": "low_dim"},
+                          "jaw_state": {"shape": [2], "type": "low_dim"}},
+                  "action": {"shape": [5]}}
+    ckpt, _ = tiny_checkpoint(tmp_path / "tiny.ckpt", shape_meta)
+    obs = {"robot_eef_pos": np.full((2, 3), 0.5, np.float32), "jaw_state": np.zeros((2, 2), np.float32)}
+    runner = SimRunner(cell={}, exemplars=["chi_1"], cell_factory=FAKE_FACTORY, progress=False)
+    for n in (None, 2):
+        spec = runner.agent_spec(str(ckpt), policy_overrides=None if n is None else {"n_action_steps": n})
+        agent = build_agent(spec)
+        assert agent.act(obs).shape == ((4 if n is None else 2), 5)
+    with pytest.raises(ValueError, match="n_action_step.*not keys of the saved policy config"):
+        runner.agent_spec(str(ckpt), policy_overrides={"n_action_step": 2})
+    with pytest.raises(ValueError, match="checkpoints only"):
+        runner.agent_spec("scripted", policy_overrides={"n_action_steps": 2})
+    proc = subprocess.run([sys.executable, "eval_sim.py", "--checkpoint", str(ckpt), "--n", "1",
+                           "--set", "n_action_step=2", "-o", str(tmp_path / "e")],
+                          capture_output=True, text=True, cwd=REPO, timeout=120)
+    assert proc.returncode == 2 and "n_action_step" in proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1, proc.stderr
+
+
 def test_eval_sim_ctrl_c_keeps_finished_episodes(tmp_path):
     import signal
     import time

@@ -1,5 +1,5 @@
 # Simulated cell, low-dim observations: joint and TCP positions + jaw state + the sim's oracle
-# leg grasp points (sim-only keys, never needed by image policies).
+# leg grasp points, also relative to the TCP (sim-only keys, never needed by image policies).
 name: chicken_sim_lowdim
 dataset_path: data/demos/chicken_sim.zarr
 
@@ -10,6 +10,8 @@ shape_meta:
     jaw_state: {shape: [2], type: low_dim}
     oracle_left_leg_pos: {shape: [3], type: low_dim}   # leg grasp points, base frame
     oracle_right_leg_pos: {shape: [3], type: low_dim}
+    oracle_left_leg_from_tcp: {shape: [3], type: low_dim}   # the same points minus the TCP
+    oracle_right_leg_from_tcp: {shape: [3], type: low_dim}
   action: {shape: [5]}
 
 dataset:

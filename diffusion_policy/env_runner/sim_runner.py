@@ -69,6 +69,8 @@ class AgentSpec:
     n_obs_steps: int | None = None
     device: str = "cpu"
     expert_kwargs: Mapping[str, Any] = field(default_factory=dict)
+    # checkpoint kind: keys of the saved policy config replaced at load, e.g. {"n_action_steps": 4}
+    policy_overrides: Mapping[str, Any] = field(default_factory=dict)
 
     @property
     def method_name(self) -> str:
@@ -124,7 +126,7 @@ def build_agent(spec: AgentSpec, cell=None, seed: int | None = None):
     if spec.kind == "checkpoint":
         from diffusion_policy.common.checkpoint import load_policy
 
-        policy = load_policy(spec.path, spec.device)
+        policy = load_policy(spec.path, spec.device, overrides=dict(spec.policy_overrides) or None)
         shape_meta = spec.shape_meta or checkpoint_task_info(spec.path)["shape_meta"]
         return PolicyAgent(policy, shape_meta, spec.device, spec.n_obs_steps)
     if spec.kind == "policy":
@@ -176,6 +178,17 @@ def checkpoint_task_info(path: str) -> dict:
     runner = task.get("env_runner") or {}
     return dict(shape_meta=shape_meta, n_obs_steps=int(n_obs) if n_obs is not None else None,
                 cell=dict(runner.get("cell") or {}) if isinstance(runner, Mapping) else {})
+
+
+def check_policy_overrides(path: str, overrides: Mapping[str, Any]) -> None:
+    """Raise one line when an override is not a key of the policy config saved in ``path``."""
+    from diffusion_policy.common.checkpoint import read_checkpoint
+
+    saved = read_checkpoint(path, device="cpu", with_state=False).config.get("policy") or {}
+    bad = [k for k in overrides if k.split(".")[0] not in saved]
+    if bad:
+        raise ValueError(f"{path}: policy override(s) {bad} are not keys of the saved policy "
+                         f"config; known keys: {', '.join(sorted(saved))}")
 
 
 def _plain(x):
@@ -524,8 +537,11 @@ class SimRunner:
             cfg["n_obs_steps"] = int(agent.n_obs_steps)
         return cfg
 
-    def agent_spec(self, policy) -> AgentSpec:
-        """AgentSpec for a Policy object, an AgentSpec, a checkpoint path or ``"scripted[:style]"``."""
+    def agent_spec(self, policy, policy_overrides: Mapping[str, Any] | None = None) -> AgentSpec:
+        """AgentSpec for a Policy object, an AgentSpec, a checkpoint path or ``"scripted[:style]"``.
+
+        ``policy_overrides`` (checkpoints only): saved policy config keys to replace at load,
+        checked here against the checkpoint so a typo fails before any worker starts."""
         if isinstance(policy, AgentSpec):
             spec = copy.copy(policy)
         elif isinstance(policy, (str, os.PathLike)):
@@ -537,9 +553,15 @@ class SimRunner:
                 if not Path(s).exists():
                     raise FileNotFoundError(f"checkpoint {s} does not exist; pass a checkpoint "
                                             "file written by train.py or --policy scripted")
-                spec = AgentSpec("checkpoint", path=s, device=self.device)
+                spec = AgentSpec("checkpoint", path=s, device=self.device,
+                                 policy_overrides=dict(policy_overrides or {}))
+                if policy_overrides:
+                    check_policy_overrides(s, policy_overrides)
         else:
             spec = AgentSpec("policy", policy=policy, device=None)
+        if policy_overrides and spec.kind != "checkpoint":
+            raise ValueError("policy overrides apply to checkpoints only (they are keys of the "
+                             "saved policy config)")
         if spec.kind == "checkpoint" and (spec.shape_meta is None or spec.n_obs_steps is None):
             info = checkpoint_task_info(spec.path)
             spec.shape_meta = spec.shape_meta or self.shape_meta or info["shape_meta"]

@@ -44,7 +44,8 @@ from .task_env import (SHACKLE_PLATE_DROP_M, TABLE_TOP_Z_M, CellGeometry, ChicGr
 
 CAMERA_KEYS = {"eye_in_hand_rgb": "gripper0_right_" + EYE_IN_HAND_CAMERA,
                "left_rgb": "left_cam", "right_rgb": "right_cam"}
-ORACLE_KEYS = ("oracle_left_leg_pos", "oracle_right_leg_pos", "oracle_carcass_pos", "oracle_carcass_quat")
+ORACLE_KEYS = ("oracle_left_leg_pos", "oracle_right_leg_pos", "oracle_left_leg_from_tcp",
+               "oracle_right_leg_from_tcp", "oracle_carcass_pos", "oracle_carcass_quat")
 
 
 @dataclass
@@ -590,11 +591,16 @@ class ChicGraspSimCell:
         d, cfg = self.data, self.cfg
         frame = {}
         frame["robot_joint_pos"] = d.qpos[self._arm_qpos_idx].astype(np.float32)
-        frame["robot_eef_pos"] = self._eef_pos_base().astype(np.float32)
+        eef = self._eef_pos_base()
+        frame["robot_eef_pos"] = eef.astype(np.float32)
         frame["jaw_state"] = self._applied_jaws()
         if cfg.include_oracle:
-            frame["oracle_left_leg_pos"] = (d.site_xpos[self._grasp_site["left"]] - self._base).astype(np.float32)
-            frame["oracle_right_leg_pos"] = (d.site_xpos[self._grasp_site["right"]] - self._base).astype(np.float32)
+            for leg in LEG_SIDES:
+                p = d.site_xpos[self._grasp_site[leg]] - self._base
+                frame[f"oracle_{leg}_leg_pos"] = p.astype(np.float32)
+                # the same point seen from the TCP (base-frame axes): what a grasp-point detector on
+                # the eye-in-hand camera would report; low-dim policies need mm precision here
+                frame[f"oracle_{leg}_leg_from_tcp"] = (p - eef).astype(np.float32)
             frame["oracle_carcass_pos"] = (d.xpos[self._carcass_body] - self._base).astype(np.float32)
             frame["oracle_carcass_quat"] = d.xquat[self._carcass_body].astype(np.float32)
         frame["timestamp"] = np.float64(self._t)
