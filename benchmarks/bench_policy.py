@@ -7,6 +7,10 @@ and ratios; never asserts on wall-clock time.
   python benchmarks/bench_policy.py                      # all policies, image setting, CPU (+CUDA)
   python benchmarks/bench_policy.py --setting reference  # diffusion_policy's real-robot setting
   python benchmarks/bench_policy.py --policies diffusion_unet --ddim-steps 8 16 --no-train
+
+Diffusion U-Net variants: eager (diffusion_policy's per-step path), film (FiLM precomputed, torch
+convolutions), optimized (the default: FiLM precomputed + oneDNN-prepacked float32 convolutions
+on a CPU), optimized_bf16 (opt-in inference_dtype=bfloat16; its action difference is printed).
 """
 from __future__ import annotations
 
@@ -26,6 +30,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from diffusion_policy.common.normalizer import LinearNormalizer, SingleFieldLinearNormalizer  # noqa: E402
+from diffusion_policy.model.common.packed_conv import onednn_available  # noqa: E402
 from diffusion_policy.model.diffusion.ema import EMAModel  # noqa: E402
 from diffusion_policy.policy.diffusion_unet import DiffusionUnetPolicy  # noqa: E402
 from diffusion_policy.policy.ibc_dfo import IbcDfoPolicy  # noqa: E402
@@ -137,6 +142,47 @@ def build(spec, batch, device, **overrides):
 
 
 # ------------------------------------------------------------------------------ latency
+def diffusion_variants(device, bf16: bool) -> dict:
+    """name -> DiffusionUnetPolicy inference attributes; 'eager' is the baseline."""
+    variants = {"eager": dict(fast_inference=False),
+                "film": dict(fast_inference=True, inference_backend="torch", inference_dtype="float32"),
+                "optimized": dict(fast_inference=True, inference_backend="auto", inference_dtype="float32")}
+    if torch.device(device).type == "cpu" and onednn_available() and bf16:
+        variants["optimized_bf16"] = dict(fast_inference=True, inference_backend="onednn",
+                                          inference_dtype="bfloat16")
+    return variants
+
+
+def bench_diffusion_latency(policy, obs, args, device, out_rows):
+    variants = diffusion_variants(device, args.bf16)
+
+    def call(settings):
+        def run():
+            for k, v in settings.items():
+                setattr(policy, k, v)
+            return policy.predict_action(obs)
+        return run
+
+    for steps in args.ddim_steps:
+        policy.num_inference_steps = steps
+        preds = {}
+        for vname, settings in variants.items():  # same noise for every variant
+            torch.manual_seed(123)
+            preds[vname] = call(settings)()["action_pred"]
+        r = interleaved({v: call(s) for v, s in variants.items()}, args.repeats, device)
+        row = dict(kind="latency", policy="diffusion_unet", device=str(device), ddim_steps=steps,
+                   load1=os.getloadavg()[0], **flat(r))
+        for vname in variants:
+            if vname == "eager":
+                continue
+            prefix = "" if vname == "optimized" else f"{vname}_"
+            row[f"{prefix}speedup"] = r["eager"]["p50_ms"] / r[vname]["p50_ms"]
+            # world units (metres for x, y, z): the same noise through each path
+            row[f"{prefix}max_abs_diff"] = float((preds[vname] - preds["eager"]).abs().max())
+        out_rows.append(row)
+        report(row)
+
+
 def bench_latency(name, spec, args, device, out_rows):
     cls, kwargs, horizon, n_obs = spec
     meta = kwargs["shape_meta"]
@@ -144,6 +190,9 @@ def bench_latency(name, spec, args, device, out_rows):
     torch.manual_seed(0)
     policy = build(spec, batch, device)
     obs = {k: v[:, :n_obs] for k, v in batch["obs"].items()}
+    if name == "diffusion_unet":
+        bench_diffusion_latency(policy, obs, args, device, out_rows)
+        return
 
     def call(flag):
         def run():
@@ -159,15 +208,7 @@ def bench_latency(name, spec, args, device, out_rows):
             outs.append(call(flag)()["action_pred"])
         return float((outs[0] - outs[1]).abs().max())
 
-    if name == "diffusion_unet":
-        for steps in args.ddim_steps:
-            policy.num_inference_steps = steps
-            diff = same_output(False, True)
-            r = interleaved({"eager": call(False), "optimized": call(True)}, args.repeats, device)
-            out_rows.append(dict(kind="latency", policy=name, device=str(device), ddim_steps=steps, **flat(r),
-                                 speedup=r["eager"]["p50_ms"] / r["optimized"]["p50_ms"], max_abs_diff=diff))
-            report(out_rows[-1])
-    elif name == "ibc_dfo":
+    if name == "ibc_dfo":
         diff = same_output(False, True)
         r = interleaved({"eager": call(False), "optimized": call(True)}, args.repeats, device)
         out_rows.append(dict(kind="latency", policy=name, device=str(device), dfo=f"{policy.dfo.n_samples}x"
@@ -289,6 +330,10 @@ def summary(rows: list[dict]) -> None:
             if "eager_p50_ms" in r:
                 print(f"predict_action {r['policy']:<15} {r['device']:<5} {tag:<12} eager {r['eager_p50_ms']:8.1f} / "
                       f"{r['eager_p95_ms']:8.1f}  {opt}  x{r['speedup']:.2f}  max|diff| {r['max_abs_diff']:.1e}")
+                for v in ("film", "optimized_bf16"):
+                    if f"{v}_p50_ms" in r:
+                        print(f"{'':>48}{v:>14} {r[f'{v}_p50_ms']:8.1f} / {r[f'{v}_p95_ms']:8.1f}  "
+                              f"x{r[f'{v}_speedup']:.2f}  max|diff| {r[f'{v}_max_abs_diff']:.1e}")
             else:
                 print(f"predict_action {r['policy']:<15} {r['device']:<5} {tag:<12} {opt}")
         else:
@@ -315,7 +360,7 @@ def main(argv=None) -> int:
     ap.add_argument("--no-train", action="store_true", help="skip the training-step benchmark")
     ap.add_argument("--no-latency", action="store_true", help="skip the predict_action benchmark")
     ap.add_argument("--no-bf16", dest="bf16", action="store_false",
-                    help="skip the mixed-precision (bf16 encoder) training variant")
+                    help="skip the bfloat16 variants (bf16 encoder in training, bf16 U-Net in inference)")
     ap.add_argument("--devices", nargs="+", default=None, help="cpu and/or cuda (default: cpu, plus cuda if present)")
     ap.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
     ap.add_argument("--small", action="store_true", help="tiny models and images (smoke test of the script)")
@@ -329,7 +374,7 @@ def main(argv=None) -> int:
             ap.error(f"--devices {d}: CUDA is not available on this machine")
     specs = policy_specs(args.setting, args.small)
     print(f"setting={args.setting} cameras={SETTINGS[args.setting]['cameras']} threads={torch.get_num_threads()} "
-          f"devices={devices} torch={torch.__version__}", flush=True)
+          f"devices={devices} torch={torch.__version__} load(1/5/15 min)={os.getloadavg()}", flush=True)
     rows: list[dict] = []
     for device in devices:
         for name in args.policies:

@@ -2,6 +2,7 @@
 state_dict round trip and reject batches that disagree with shape_meta. Tiny models, seconds each."""
 from __future__ import annotations
 
+import pickle
 from pathlib import Path
 
 import numpy as np
@@ -11,6 +12,7 @@ from hydra.utils import instantiate
 from omegaconf import OmegaConf
 
 from diffusion_policy.common.normalizer import LinearNormalizer, SingleFieldLinearNormalizer
+from diffusion_policy.model.common.packed_conv import PackedConv
 from diffusion_policy.model.diffusion.ema import EMAModel
 from diffusion_policy.model.vision.obs_encoder import ObsEncoder, ShapeMetaError
 from diffusion_policy.policy.base import Policy
@@ -293,6 +295,105 @@ def test_channels_last_and_bf16_encoder_options_keep_the_policy_usable():
     assert torch.isfinite(loss) and mixed.obs_encoder.trunks["left_rgb"][0].weight.grad.dtype == torch.float32
     with pytest.raises(ValueError, match="autocast_dtype"):
         tiny_diffusion(IMAGE_META, encoder_autocast="int8")
+
+
+def test_packed_conv_equals_the_module_for_every_conv_kind_and_batch():
+    torch.manual_seed(0)
+    cases = [(torch.nn.Conv1d(6, 8, 5, padding=2), (2, 6, 16)), (torch.nn.Conv1d(6, 8, 3, 2, 1), (2, 6, 16)),
+             (torch.nn.Conv1d(6, 8, 1), (2, 6, 4)), (torch.nn.ConvTranspose1d(8, 8, 4, 2, 1), (2, 8, 8)),
+             (torch.nn.Conv2d(3, 8, 7, 2, 3, bias=False), (2, 3, 20, 20))]
+    with torch.inference_mode():
+        for conv, shape in cases:
+            packed = PackedConv(conv, torch.Size(shape))
+            for batch in (shape[0], 3):  # packed for one batch size, correct for another
+                x = torch.randn(batch, *shape[1:])
+                torch.testing.assert_close(packed(x), conv(x), atol=1e-5, rtol=1e-5)
+            half = PackedConv(conv, torch.Size(shape), torch.bfloat16)(x)
+            assert half.dtype == torch.float32
+            torch.testing.assert_close(half, conv(x), atol=0.05, rtol=0.05)
+
+
+def packed_diffusion(**kw):
+    # 256 channels: the 256x256 convolutions are large enough to be packed, the others are not
+    return tiny_diffusion(IMAGE_META, down_dims=[64, 256], inference_backend="onednn", **kw)
+
+
+def predict(policy, obs, seed, **settings):
+    saved = {k: getattr(policy, k) for k in settings}
+    for k, v in settings.items():
+        setattr(policy, k, v)
+    torch.manual_seed(seed)
+    out = policy.predict_action(obs)["action_pred"]
+    for k, v in saved.items():
+        setattr(policy, k, v)
+    return out
+
+
+def test_diffusion_onednn_packed_path_equals_reference_and_never_serves_stale_weights():
+    torch.manual_seed(0)
+    batch = synthetic_batch(IMAGE_META, batch_size=2)
+    policy = packed_diffusion()
+    policy.set_normalizer(fit_normalizer(batch, IMAGE_META))
+    train(policy, batch, 2)
+    obs = obs_window(batch, 2)
+    packed = predict(policy, obs, 1)
+    assert policy.model.num_packed_convs() > 0  # the oneDNN path really ran
+    ref = predict(policy, obs, 1, fast_inference=False)
+    torch.testing.assert_close(packed, ref, atol=1e-5, rtol=1e-5)
+
+    # a policy holding packed weights pickles (sim workers) without them, and predicts the same
+    shipped = pickle.loads(pickle.dumps(policy))
+    assert shipped.model.num_packed_convs() == 0
+    torch.testing.assert_close(predict(shipped, obs, 1), packed, atol=1e-5, rtol=1e-5)
+
+    # EMA: deepcopy of a policy holding packed weights, then in-place updates of its weights
+    ema = EMAModel(policy)
+    averaged = ema.averaged_model
+    before = predict(averaged, obs, 2)
+    train(policy, batch, 1)
+    ema.step(policy)  # foreach lerp, no train()/load_state_dict on the averaged model
+    after = predict(averaged, obs, 2)
+    assert not torch.allclose(after, before)
+    torch.testing.assert_close(after, predict(averaged, obs, 2, fast_inference=False), atol=1e-5, rtol=1e-5)
+
+    # in-place edit of one packed weight only
+    policy.eval()
+    predict(policy, obs, 3)
+    with torch.no_grad():
+        policy.model.mid_modules[0].blocks[0][0].weight.mul_(1.5)
+    torch.testing.assert_close(predict(policy, obs, 3), predict(policy, obs, 3, fast_inference=False),
+                               atol=1e-5, rtol=1e-5)
+
+    # load_state_dict: the next prediction uses the loaded weights
+    other = packed_diffusion()
+    other.set_normalizer(fit_normalizer(batch, IMAGE_META))
+    other.eval()
+    want = predict(other, obs, 4, fast_inference=False)
+    assert not torch.allclose(predict(policy, obs, 4), want)
+    policy.load_state_dict(other.state_dict())
+    torch.testing.assert_close(predict(policy, obs, 4), want, atol=1e-5, rtol=1e-5)
+
+
+def test_diffusion_half_precision_inference_is_opt_in_and_close():
+    torch.manual_seed(0)
+    batch = synthetic_batch(IMAGE_META, batch_size=2)
+    policy = packed_diffusion()
+    policy.set_normalizer(fit_normalizer(batch, IMAGE_META))
+    policy.eval()
+    obs = obs_window(batch, 2)
+    assert policy.inference_dtype == "float32"
+    assert OmegaConf.load(CONFIG_DIR / "diffusion_unet.yaml").inference_dtype == "float32"
+    ref = predict(policy, obs, 5, fast_inference=False)
+    for dtype in ("float16", "bfloat16"):
+        half = predict(policy, obs, 5, inference_dtype=dtype)
+        assert torch.isfinite(half).all() and not torch.equal(half, ref)
+        torch.testing.assert_close(half[..., :3], ref[..., :3], atol=0.05, rtol=0)  # metres
+    with pytest.raises(ValueError, match="inference_dtype"):
+        tiny_diffusion(inference_dtype="int8")
+    with pytest.raises(ValueError, match="inference_backend"):
+        tiny_diffusion(inference_dtype="bfloat16", inference_backend="torch")
+    with pytest.raises(ValueError, match="inference_backend"):
+        tiny_diffusion(inference_backend="mkl")
 
 
 # ---------------------------------------------------------------------------- encoder, errors

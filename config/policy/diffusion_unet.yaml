@@ -38,3 +38,7 @@ jaw_loss_weight: 1.0
 
 # precompute FiLM per call + cached schedule (same math as the per-step path)
 fast_inference: true
+# auto: on a CPU, U-Net convolutions with weights prepacked once for oneDNN (repacked when the
+# weights change; float32, equal up to summation order); torch: the modules' own calls
+inference_backend: auto
+inference_dtype: float32  # bfloat16 (oneDNN, opt-in): ~2x faster on AMX CPUs, actions differ by up to ~1-2 cm

@@ -16,9 +16,13 @@ from diffusers import DDIMScheduler, DDPMScheduler
 
 from diffusion_policy.action import JAWS, POS
 from diffusion_policy.common.normalizer import LinearNormalizer
+from diffusion_policy.model.common.packed_conv import onednn_available, packed_dtype, run_conv
 from diffusion_policy.model.diffusion.conditional_unet1d import ConditionalUnet1D
 from diffusion_policy.model.vision.obs_encoder import ObsEncoder, ShapeMetaError, parse_shape_meta
 from diffusion_policy.policy.policy_io import check_action_batch, decode_action, flatten_time, normalize_obs
+
+
+INFERENCE_BACKENDS = ("auto", "onednn", "torch")
 
 
 class DiffusionUnetPolicy(nn.Module):
@@ -28,6 +32,12 @@ class DiffusionUnetPolicy(nn.Module):
     observation features predicts the jaw logits of every horizon step, trained with BCE.
     ``fast_inference``: sample with FiLM precomputed once per call and cached schedules (same
     math as the per-step path, which stays available with ``fast_inference=False``).
+    ``inference_backend`` (fast path only): ``"onednn"`` runs the U-Net's convolutions with weights
+    prepacked once for oneDNN (CPU; repacked whenever the weights change, so never stale; equal to
+    the plain path up to float32 summation order), ``"torch"`` with the modules' own calls,
+    ``"auto"`` picks oneDNN on a CPU that has it. ``inference_dtype="bfloat16"`` (opt-in, oneDNN
+    only) packs weights and runs the convolutions in bfloat16: about half the bytes per denoising
+    step, but the actions differ from the float32 path (see benchmarks/bench_policy.py).
     """
 
     def __init__(self, shape_meta: Mapping, horizon: int = 16, n_obs_steps: int = 2,
@@ -40,7 +50,8 @@ class DiffusionUnetPolicy(nn.Module):
                  crop_shape: Sequence[int] | None = (84, 84), share_rgb_model: bool = False,
                  num_keypoints: int = 32, feature_dim: int = 64,
                  channels_last: bool = False, encoder_autocast: str | None = None, jaw_head: bool = False,
-                 jaw_head_hidden: int = 512, jaw_loss_weight: float = 1.0, fast_inference: bool = True):
+                 jaw_head_hidden: int = 512, jaw_loss_weight: float = 1.0, fast_inference: bool = True,
+                 inference_backend: str = "auto", inference_dtype: str = "float32"):
         super().__init__()
         self.obs_specs, action_shape = parse_shape_meta(shape_meta)
         if action_shape != (5,):
@@ -51,11 +62,19 @@ class DiffusionUnetPolicy(nn.Module):
                              f"exceeds horizon {horizon}; raise horizon or lower n_action_steps")
         if inference_scheduler not in ("ddim", "ddpm"):
             raise ValueError(f"inference_scheduler must be 'ddim' or 'ddpm', got {inference_scheduler!r}")
+        if inference_backend not in INFERENCE_BACKENDS:
+            raise ValueError(f"inference_backend must be one of {INFERENCE_BACKENDS}, got {inference_backend!r}")
+        packed_dtype(inference_dtype)  # validates the name
+        if inference_dtype != "float32" and inference_backend == "torch":
+            raise ValueError(f"inference_dtype={inference_dtype!r} needs inference_backend 'onednn' or 'auto' "
+                             f"(the torch backend runs float32)")
         self.horizon, self.n_obs_steps, self.n_action_steps = int(horizon), int(n_obs_steps), int(n_action_steps)
         self.action_dim = 5
         self.jaw_head_enabled = bool(jaw_head)
         self.jaw_loss_weight = float(jaw_loss_weight)
         self.fast_inference = bool(fast_inference)
+        self.inference_backend = inference_backend
+        self.inference_dtype = inference_dtype
         self.num_inference_steps = int(num_inference_steps)
         self.obs_encoder = ObsEncoder(shape_meta, crop_shape, share_rgb_model, num_keypoints, feature_dim,
                                        channels_last=channels_last, autocast_dtype=encoder_autocast)
@@ -144,12 +163,30 @@ class DiffusionUnetPolicy(nn.Module):
             x = self.sampler.step(eps, t, x).prev_sample
         return x
 
+    def _conv_runner(self, sample: torch.Tensor):
+        """How the fast path runs the U-Net's convolutions for ``sample`` (see the class doc)."""
+        backend = self.inference_backend
+        on_cpu = sample.device.type == "cpu"
+        if backend == "auto":
+            backend = "onednn" if on_cpu and onednn_available() else "torch"
+        if backend == "onednn":
+            if not on_cpu or not onednn_available():
+                where = "this torch build has no oneDNN" if on_cpu else f"the policy is on {sample.device}"
+                raise ValueError(f"inference_backend='onednn' runs on a CPU with oneDNN, but {where}; set "
+                                 f"policy.inference_backend to 'auto' or 'torch'")
+            return self.model.packed_convs(sample, packed_dtype(self.inference_dtype))
+        if self.inference_dtype != "float32":
+            raise ValueError(f"inference_dtype={self.inference_dtype!r} runs on the oneDNN backend (CPU), "
+                             f"but the policy is on {sample.device}; set policy.inference_dtype=float32")
+        return run_conv
+
     def _sample_fast(self, cond: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
         timesteps = self._timesteps()
         films = self.model.film_for_steps(timesteps, cond)
+        conv = self._conv_runner(noise)
         x = noise
         for t, film in zip(timesteps, films):
-            eps = self.model.forward_film(x, film)
+            eps = self.model.forward_film(x, film, conv)
             x = self.sampler.step(eps, t, x).prev_sample
         return x
 

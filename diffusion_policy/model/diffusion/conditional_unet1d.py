@@ -4,6 +4,8 @@ The conditioning vector is [diffusion-step embedding, global observation feature
 FiLM projection is linear in that concatenation, the observation part and the step part can be
 computed separately: ``film_for_steps`` does it once per sampling call, and ``forward_film`` runs
 the denoiser with those precomputed scales and biases (same math, no per-step projection).
+``forward_film`` takes a convolution runner, so inference on a CPU can run every convolution with
+weights prepacked for oneDNN (``packed_convs``) instead of the modules' own calls.
 """
 from __future__ import annotations
 
@@ -13,6 +15,8 @@ from typing import Sequence
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
+
+from diffusion_policy.model.common.packed_conv import ConvRunner, PackedConvs, run_conv
 
 
 class SinusoidalPosEmb(nn.Module):
@@ -34,6 +38,11 @@ class Conv1dBlock(nn.Sequential):
         super().__init__(nn.Conv1d(in_channels, out_channels, kernel_size, padding=kernel_size // 2),
                          nn.GroupNorm(n_groups, out_channels), nn.Mish())
 
+    def run(self, x: torch.Tensor, conv: ConvRunner = run_conv) -> torch.Tensor:
+        """``forward`` with the convolution run by ``conv(module, x)``."""
+        conv_layer, norm, act = self
+        return act(norm(conv(conv_layer, x)))
+
 
 class ConditionalResidualBlock1D(nn.Module):
     """Two conv blocks; the first one's output is modulated as ``scale * h + bias`` (FiLM)."""
@@ -53,15 +62,16 @@ class ConditionalResidualBlock1D(nn.Module):
         """(B, cond_dim) -> (B, 2C, 1) [scale; bias] (or (B, C, 1) bias only)."""
         return self.cond_linear(F.mish(cond)).unsqueeze(-1)
 
-    def forward_film(self, x: torch.Tensor, film: torch.Tensor) -> torch.Tensor:
-        out = self.blocks[0](x)
+    def forward_film(self, x: torch.Tensor, film: torch.Tensor, conv: ConvRunner = run_conv) -> torch.Tensor:
+        out = self.blocks[0].run(x, conv)
         if self.cond_predict_scale:
             scale, bias = film[:, :self.out_channels], film[:, self.out_channels:]
             out = torch.addcmul(bias, scale, out)
         else:
             out = out + film
-        out = self.blocks[1](out)
-        return out + self.residual_conv(x)
+        out = self.blocks[1].run(out, conv)
+        residual = x if isinstance(self.residual_conv, nn.Identity) else conv(self.residual_conv, x)
+        return out + residual
 
     def forward(self, x: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
         return self.forward_film(x, self.film(cond))
@@ -75,6 +85,10 @@ class Downsample1d(nn.Conv1d):
 class Upsample1d(nn.ConvTranspose1d):
     def __init__(self, dim: int):
         super().__init__(dim, dim, 4, 2, 1)
+
+
+def _clear_packed_after_load(module: "ConditionalUnet1D", incompatible_keys) -> None:
+    module.clear_packed()
 
 
 class ConditionalUnet1D(nn.Module):
@@ -113,6 +127,45 @@ class ConditionalUnet1D(nn.Module):
                                         nn.Conv1d(start, int(input_dim), 1))
         self.res_blocks = [m for m in self.modules() if isinstance(m, ConditionalResidualBlock1D)]
         self._n_levels = len(in_out)
+        self._packed: dict[torch.dtype, PackedConvs] = {}  # inference cache, never in state_dict
+        # also when a parent module loads the state (it calls no child's load_state_dict)
+        self.register_load_state_dict_post_hook(_clear_packed_after_load)
+
+    # ------------------------------------------------------------------ packed inference weights
+    def packed_convs(self, sample: torch.Tensor, dtype: torch.dtype = torch.float32) -> PackedConvs:
+        """Convolution runner with oneDNN-prepacked weights for ``sample``'s shape (CPU only).
+
+        Weights are packed on first use and repacked whenever a convolution's parameters change
+        (optimizer step, EMA update, ``load_state_dict``, ``.to()``), so the runner always computes
+        with the current weights. ``train()`` and loading a state dict also free the packed copies.
+        """
+        if sample.device.type != "cpu":
+            raise ValueError(f"oneDNN packed convolutions run on the CPU; the sample is on {sample.device}")
+        packed = self._packed.get(dtype)
+        if packed is None:
+            self._packed.clear()  # one dtype at a time: each packed copy is as large as the weights
+            packed = self._packed[dtype] = PackedConvs(dtype)
+        return packed.begin(tuple(sample.shape))
+
+    def num_packed_convs(self) -> int:
+        """Convolutions currently served from packed weights (0 until a packed call ran)."""
+        return sum(len(p) for p in self._packed.values())
+
+    def clear_packed(self) -> None:
+        """Free the packed inference weights (they are rebuilt on the next packed call)."""
+        for packed in self._packed.values():
+            packed.clear()
+        self._packed.clear()
+
+    def train(self, mode: bool = True):
+        self.clear_packed()
+        return super().train(mode)
+
+    def __getstate__(self):
+        # deepcopy (EMA) and pickling skip the packed copies: oneDNN's opaque tensors have no storage
+        state = dict(super().__getstate__())
+        state["_packed"] = {}
+        return state
 
     def _cond(self, timesteps: torch.Tensor, global_cond: torch.Tensor) -> torch.Tensor:
         if timesteps.dim() == 0:
@@ -135,24 +188,27 @@ class ConditionalUnet1D(nn.Module):
             per_block.append((step_part[:, None, :] + obs_part[None]).unsqueeze(-1))  # (S, B, 2C, 1)
         return [[f[s] for f in per_block] for s in range(timesteps.shape[0])]
 
-    def forward_film(self, sample: torch.Tensor, films: Sequence[torch.Tensor]) -> torch.Tensor:
-        """Denoise with precomputed FiLM tensors (one per residual block, in ``res_blocks`` order)."""
+    def forward_film(self, sample: torch.Tensor, films: Sequence[torch.Tensor],
+                     conv: ConvRunner = run_conv) -> torch.Tensor:
+        """Denoise with precomputed FiLM tensors (one per residual block, in ``res_blocks`` order);
+        every convolution runs as ``conv(module, x)`` (the module's own call by default)."""
         x = sample.transpose(1, 2)
         it = iter(films)
         skips = []
         for res1, res2, down in self.down_modules:
-            x = res1.forward_film(x, next(it))
-            x = res2.forward_film(x, next(it))
+            x = res1.forward_film(x, next(it), conv)
+            x = res2.forward_film(x, next(it), conv)
             skips.append(x)
-            x = down(x)
+            x = x if isinstance(down, nn.Identity) else conv(down, x)
         for res in self.mid_modules:
-            x = res.forward_film(x, next(it))
+            x = res.forward_film(x, next(it), conv)
         for res1, res2, up in self.up_modules:
             x = torch.cat([x, skips.pop()], dim=1)
-            x = res1.forward_film(x, next(it))
-            x = res2.forward_film(x, next(it))
-            x = up(x)
-        x = self.final_conv(x)
+            x = res1.forward_film(x, next(it), conv)
+            x = res2.forward_film(x, next(it), conv)
+            x = conv(up, x)
+        block, out_conv = self.final_conv
+        x = conv(out_conv, block.run(x, conv))
         return x.transpose(1, 2)
 
     def forward(self, sample: torch.Tensor, timestep: torch.Tensor | int, global_cond: torch.Tensor) -> torch.Tensor:
