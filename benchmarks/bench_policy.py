@@ -10,7 +10,8 @@ and ratios; never asserts on wall-clock time.
 
 Diffusion U-Net variants: eager (diffusion_policy's per-step path), film (FiLM precomputed, torch
 convolutions), optimized (the default: FiLM precomputed + oneDNN-prepacked float32 convolutions
-on a CPU), optimized_bf16 (opt-in inference_dtype=bfloat16; its action difference is printed).
+on a CPU), optimized_fp16 / optimized_bf16 (opt-in inference_dtype float16 / bfloat16: half the
+weight bytes, rounded weights and activations; their action differences are printed).
 """
 from __future__ import annotations
 
@@ -148,8 +149,8 @@ def diffusion_variants(device, bf16: bool) -> dict:
                 "film": dict(fast_inference=True, inference_backend="torch", inference_dtype="float32"),
                 "optimized": dict(fast_inference=True, inference_backend="auto", inference_dtype="float32")}
     if torch.device(device).type == "cpu" and onednn_available() and bf16:
-        variants["optimized_bf16"] = dict(fast_inference=True, inference_backend="onednn",
-                                          inference_dtype="bfloat16")
+        for name, dtype in (("optimized_fp16", "float16"), ("optimized_bf16", "bfloat16")):
+            variants[name] = dict(fast_inference=True, inference_backend="onednn", inference_dtype=dtype)
     return variants
 
 
@@ -322,15 +323,17 @@ def report(row: dict) -> None:
 
 
 def summary(rows: list[dict]) -> None:
-    print("\n==== summary (wall-clock p50 / p95 ms; speedup = eager p50 / optimized p50) ====")
+    print(f"\n==== summary (wall-clock p50 / p95 ms; speedup = eager p50 / optimized p50; max|diff| of "
+          f"action_pred, world units; load now {os.getloadavg()[0]:.2f}) ====")
     for r in rows:
         if r["kind"] == "latency":
             tag = f"DDIM {r['ddim_steps']:>3}" if "ddim_steps" in r else r.get("dfo", "1 frame/call")
             opt = f"optimized {r['optimized_p50_ms']:8.1f} / {r['optimized_p95_ms']:8.1f}"
             if "eager_p50_ms" in r:
                 print(f"predict_action {r['policy']:<15} {r['device']:<5} {tag:<12} eager {r['eager_p50_ms']:8.1f} / "
-                      f"{r['eager_p95_ms']:8.1f}  {opt}  x{r['speedup']:.2f}  max|diff| {r['max_abs_diff']:.1e}")
-                for v in ("film", "optimized_bf16"):
+                      f"{r['eager_p95_ms']:8.1f}  {opt}  x{r['speedup']:.2f}  max|diff| {r['max_abs_diff']:.1e}"
+                      + (f"  (load {r['load1']:.1f})" if "load1" in r else ""))
+                for v in ("film", "optimized_fp16", "optimized_bf16"):
                     if f"{v}_p50_ms" in r:
                         print(f"{'':>48}{v:>14} {r[f'{v}_p50_ms']:8.1f} / {r[f'{v}_p95_ms']:8.1f}  "
                               f"x{r[f'{v}_speedup']:.2f}  max|diff| {r[f'{v}_max_abs_diff']:.1e}")

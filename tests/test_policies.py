@@ -313,9 +313,15 @@ def test_packed_conv_equals_the_module_for_every_conv_kind_and_batch():
             torch.testing.assert_close(half, conv(x), atol=0.05, rtol=0.05)
 
 
+# images large enough for a 2x2 trunk feature map, so the image features depend on the weights
+PACKED_META = {"obs": {"left_rgb": {"shape": [3, 64, 64], "type": "rgb"},
+                       "robot_joint_pos": {"shape": [6], "type": "low_dim"}},
+               "action": {"shape": [5]}}
+
+
 def packed_diffusion(**kw):
-    # 256 channels: the 256x256 convolutions are large enough to be packed, the others are not
-    return tiny_diffusion(IMAGE_META, down_dims=[64, 256], inference_backend="onednn", **kw)
+    # 256 channels: the U-Net's 256x256 convolutions are large enough to be packed, the others not
+    return tiny_diffusion(PACKED_META, down_dims=[64, 256], inference_backend="onednn", crop_shape=[56, 56], **kw)
 
 
 def predict(policy, obs, seed, **settings):
@@ -331,13 +337,13 @@ def predict(policy, obs, seed, **settings):
 
 def test_diffusion_onednn_packed_path_equals_reference_and_never_serves_stale_weights():
     torch.manual_seed(0)
-    batch = synthetic_batch(IMAGE_META, batch_size=2)
+    batch = synthetic_batch(PACKED_META, batch_size=2)
     policy = packed_diffusion()
-    policy.set_normalizer(fit_normalizer(batch, IMAGE_META))
+    policy.set_normalizer(fit_normalizer(batch, PACKED_META))
     train(policy, batch, 2)
     obs = obs_window(batch, 2)
     packed = predict(policy, obs, 1)
-    assert policy.model.num_packed_convs() > 0  # the oneDNN path really ran
+    assert policy.model.num_packed_convs() > 0 and policy.obs_encoder.num_packed_convs() > 0  # oneDNN ran
     ref = predict(policy, obs, 1, fast_inference=False)
     torch.testing.assert_close(packed, ref, atol=1e-5, rtol=1e-5)
 
@@ -356,17 +362,20 @@ def test_diffusion_onednn_packed_path_equals_reference_and_never_serves_stale_we
     assert not torch.allclose(after, before)
     torch.testing.assert_close(after, predict(averaged, obs, 2, fast_inference=False), atol=1e-5, rtol=1e-5)
 
-    # in-place edit of one packed weight only
+    # in-place edits of single packed weights (U-Net, image trunk) only
     policy.eval()
-    predict(policy, obs, 3)
-    with torch.no_grad():
-        policy.model.mid_modules[0].blocks[0][0].weight.mul_(1.5)
-    torch.testing.assert_close(predict(policy, obs, 3), predict(policy, obs, 3, fast_inference=False),
-                               atol=1e-5, rtol=1e-5)
+    for weight in (policy.model.mid_modules[0].blocks[0][0].weight,
+                   policy.obs_encoder.trunks["left_rgb"][4][0].conv1.weight):
+        before = predict(policy, obs, 3)
+        with torch.no_grad():
+            weight.add_(torch.randn_like(weight) * weight.std())
+        after = predict(policy, obs, 3)
+        assert not torch.allclose(after, before)
+        torch.testing.assert_close(after, predict(policy, obs, 3, fast_inference=False), atol=1e-5, rtol=1e-5)
 
     # load_state_dict: the next prediction uses the loaded weights
     other = packed_diffusion()
-    other.set_normalizer(fit_normalizer(batch, IMAGE_META))
+    other.set_normalizer(fit_normalizer(batch, PACKED_META))
     other.eval()
     want = predict(other, obs, 4, fast_inference=False)
     assert not torch.allclose(predict(policy, obs, 4), want)
@@ -376,9 +385,9 @@ def test_diffusion_onednn_packed_path_equals_reference_and_never_serves_stale_we
 
 def test_diffusion_half_precision_inference_is_opt_in_and_close():
     torch.manual_seed(0)
-    batch = synthetic_batch(IMAGE_META, batch_size=2)
+    batch = synthetic_batch(PACKED_META, batch_size=2)
     policy = packed_diffusion()
-    policy.set_normalizer(fit_normalizer(batch, IMAGE_META))
+    policy.set_normalizer(fit_normalizer(batch, PACKED_META))
     policy.eval()
     obs = obs_window(batch, 2)
     assert policy.inference_dtype == "float32"

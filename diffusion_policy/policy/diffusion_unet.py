@@ -32,12 +32,13 @@ class DiffusionUnetPolicy(nn.Module):
     observation features predicts the jaw logits of every horizon step, trained with BCE.
     ``fast_inference``: sample with FiLM precomputed once per call and cached schedules (same
     math as the per-step path, which stays available with ``fast_inference=False``).
-    ``inference_backend`` (fast path only): ``"onednn"`` runs the U-Net's convolutions with weights
-    prepacked once for oneDNN (CPU; repacked whenever the weights change, so never stale; equal to
-    the plain path up to float32 summation order), ``"torch"`` with the modules' own calls,
-    ``"auto"`` picks oneDNN on a CPU that has it. ``inference_dtype="bfloat16"`` (opt-in, oneDNN
-    only) packs weights and runs the convolutions in bfloat16: about half the bytes per denoising
-    step, but the actions differ from the float32 path (see benchmarks/bench_policy.py).
+    ``inference_backend`` (fast path only): ``"onednn"`` runs the U-Net's and the image trunks'
+    convolutions with weights prepacked once for oneDNN (CPU; repacked whenever the weights change,
+    so never stale; equal to the plain path up to float32 summation order), ``"torch"`` with the
+    modules' own calls, ``"auto"`` picks oneDNN on a CPU that has it. ``inference_dtype`` float16
+    or bfloat16 (opt-in, oneDNN only) packs the U-Net's weights and runs its convolutions at half
+    width: half the bytes per denoising step, but rounded weights and activations move the actions
+    (benchmarks/bench_policy.py prints by how much); the encoder stays float32.
     """
 
     def __init__(self, shape_meta: Mapping, horizon: int = 16, n_obs_steps: int = 2,
@@ -116,8 +117,10 @@ class DiffusionUnetPolicy(nn.Module):
     def reset(self) -> None:
         """Stateless between calls."""
 
-    def _global_cond(self, nobs: Mapping[str, torch.Tensor], batch_size: int) -> torch.Tensor:
-        return self.obs_encoder(flatten_time(nobs)).reshape(batch_size, -1)
+    def _global_cond(self, nobs: Mapping[str, torch.Tensor], batch_size: int, packed: bool = False) -> torch.Tensor:
+        obs = flatten_time(nobs)
+        conv = self.obs_encoder.inference_convs(obs) if packed else run_conv
+        return self.obs_encoder(obs, conv).reshape(batch_size, -1)
 
     def compute_loss(self, batch: Mapping) -> tuple[torch.Tensor, dict]:
         if "obs" not in batch or "action" not in batch:
@@ -163,27 +166,25 @@ class DiffusionUnetPolicy(nn.Module):
             x = self.sampler.step(eps, t, x).prev_sample
         return x
 
-    def _conv_runner(self, sample: torch.Tensor):
-        """How the fast path runs the U-Net's convolutions for ``sample`` (see the class doc)."""
+    def _use_onednn(self, device: torch.device) -> bool:
+        """Whether the fast path runs its convolutions with oneDNN-prepacked weights (class doc)."""
         backend = self.inference_backend
-        on_cpu = sample.device.type == "cpu"
-        if backend == "auto":
-            backend = "onednn" if on_cpu and onednn_available() else "torch"
-        if backend == "onednn":
-            if not on_cpu or not onednn_available():
-                where = "this torch build has no oneDNN" if on_cpu else f"the policy is on {sample.device}"
-                raise ValueError(f"inference_backend='onednn' runs on a CPU with oneDNN, but {where}; set "
-                                 f"policy.inference_backend to 'auto' or 'torch'")
-            return self.model.packed_convs(sample, packed_dtype(self.inference_dtype))
-        if self.inference_dtype != "float32":
+        on_cpu = device.type == "cpu"
+        if backend == "onednn" and (not on_cpu or not onednn_available()):
+            where = "this torch build has no oneDNN" if on_cpu else f"the policy is on {device}"
+            raise ValueError(f"inference_backend='onednn' runs on a CPU with oneDNN, but {where}; set "
+                             f"policy.inference_backend to 'auto' or 'torch'")
+        use = backend == "onednn" or (backend == "auto" and on_cpu and onednn_available())
+        if not use and self.inference_dtype != "float32":
             raise ValueError(f"inference_dtype={self.inference_dtype!r} runs on the oneDNN backend (CPU), "
-                             f"but the policy is on {sample.device}; set policy.inference_dtype=float32")
-        return run_conv
+                             f"but the policy is on {device}; set policy.inference_dtype=float32")
+        return use
 
-    def _sample_fast(self, cond: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
+    def _sample_fast(self, cond: torch.Tensor, noise: torch.Tensor, packed: bool = False) -> torch.Tensor:
         timesteps = self._timesteps()
         films = self.model.film_for_steps(timesteps, cond)
-        conv = self._conv_runner(noise)
+        conv = (self.model.packed_convs(tuple(noise.shape), noise.device, packed_dtype(self.inference_dtype))
+                if packed else run_conv)
         x = noise
         for t, film in zip(timesteps, films):
             eps = self.model.forward_film(x, film, conv)
@@ -197,10 +198,13 @@ class DiffusionUnetPolicy(nn.Module):
         with torch.inference_mode():
             nobs = normalize_obs(self.normalizer, obs, self.obs_specs, self.n_obs_steps, "obs", last=True)
             bsz = next(iter(nobs.values())).shape[0]
-            cond = self._global_cond(nobs, bsz)
+            packed = self.fast_inference and self._use_onednn(next(iter(nobs.values())).device)
+            cond = self._global_cond(nobs, bsz, packed)
             noise = torch.randn(bsz, self.horizon, self.diffused_dim, device=cond.device, dtype=cond.dtype)
-            sample = self._sample_fast if self.fast_inference else self._sample_reference
-            nsample = sample(cond, noise)
+            if self.fast_inference:
+                nsample = self._sample_fast(cond, noise, packed)
+            else:
+                nsample = self._sample_reference(cond, noise)
             jaw_logits = None
             if self.jaw_head is not None:
                 jaw_logits = self.jaw_head(cond).reshape(bsz, self.horizon, 2)

@@ -139,3 +139,56 @@ class PackedConvs:
                 return conv(x)
             entry = self._packed[conv] = (_signature(conv), PackedConv(conv, x.shape, self.dtype))
         return entry[1](x)
+
+
+def _clear_packed_after_load(module: "PackedWeights", incompatible_keys) -> None:
+    module.clear_packed()
+
+
+class PackedWeights:
+    """Mixin for an ``nn.Module`` that runs its convolutions through a ``PackedConvs`` at inference.
+
+    Keeps one runner (one dtype at a time: each packed copy is as large as the weights), frees it on
+    ``train()`` and after any state-dict load (also one done by a parent module), and leaves it out
+    of deepcopy and pickling (oneDNN's opaque tensors have no storage). Call
+    ``_init_packed_weights()`` in ``__init__``.
+    """
+
+    packed_min_weight_bytes = MIN_PACK_BYTES
+
+    def _init_packed_weights(self) -> None:
+        self._packed: dict[torch.dtype, PackedConvs] = {}
+        self.register_load_state_dict_post_hook(_clear_packed_after_load)
+
+    def packed_convs(self, key, device: torch.device, dtype: torch.dtype = torch.float32) -> PackedConvs:
+        """Runner with oneDNN-prepacked weights for inputs described by ``key`` (e.g. their shapes).
+
+        Weights are packed on first use and repacked whenever a convolution's parameters change
+        (optimizer step, EMA update, ``load_state_dict``, ``.to()``), so it always computes with the
+        current weights."""
+        if torch.device(device).type != "cpu":
+            raise ValueError(f"oneDNN packed convolutions run on the CPU; the input is on {device}")
+        packed = self._packed.get(dtype)
+        if packed is None:
+            self.clear_packed()
+            packed = self._packed[dtype] = PackedConvs(dtype, self.packed_min_weight_bytes)
+        return packed.begin(key)
+
+    def num_packed_convs(self) -> int:
+        """Convolutions currently served from packed weights (0 until a packed call ran)."""
+        return sum(len(p) for p in self._packed.values())
+
+    def clear_packed(self) -> None:
+        """Free the packed inference weights (they are rebuilt on the next packed call)."""
+        for packed in self._packed.values():
+            packed.clear()
+        self._packed.clear()
+
+    def train(self, mode: bool = True):
+        self.clear_packed()
+        return super().train(mode)
+
+    def __getstate__(self):
+        state = dict(super().__getstate__())
+        state["_packed"] = {}
+        return state

@@ -5,7 +5,7 @@ FiLM projection is linear in that concatenation, the observation part and the st
 computed separately: ``film_for_steps`` does it once per sampling call, and ``forward_film`` runs
 the denoiser with those precomputed scales and biases (same math, no per-step projection).
 ``forward_film`` takes a convolution runner, so inference on a CPU can run every convolution with
-weights prepacked for oneDNN (``packed_convs``) instead of the modules' own calls.
+weights prepacked for oneDNN (``packed_convs(sample.shape, device)``) instead of the modules' own calls.
 """
 from __future__ import annotations
 
@@ -16,7 +16,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from diffusion_policy.model.common.packed_conv import ConvRunner, PackedConvs, run_conv
+from diffusion_policy.model.common.packed_conv import ConvRunner, PackedWeights, run_conv
 
 
 class SinusoidalPosEmb(nn.Module):
@@ -87,11 +87,7 @@ class Upsample1d(nn.ConvTranspose1d):
         super().__init__(dim, dim, 4, 2, 1)
 
 
-def _clear_packed_after_load(module: "ConditionalUnet1D", incompatible_keys) -> None:
-    module.clear_packed()
-
-
-class ConditionalUnet1D(nn.Module):
+class ConditionalUnet1D(PackedWeights, nn.Module):
     """(B, T, input_dim) noisy sequence, diffusion step, (B, global_cond_dim) -> (B, T, input_dim)."""
 
     def __init__(self, input_dim: int, global_cond_dim: int, diffusion_step_embed_dim: int = 256,
@@ -127,45 +123,7 @@ class ConditionalUnet1D(nn.Module):
                                         nn.Conv1d(start, int(input_dim), 1))
         self.res_blocks = [m for m in self.modules() if isinstance(m, ConditionalResidualBlock1D)]
         self._n_levels = len(in_out)
-        self._packed: dict[torch.dtype, PackedConvs] = {}  # inference cache, never in state_dict
-        # also when a parent module loads the state (it calls no child's load_state_dict)
-        self.register_load_state_dict_post_hook(_clear_packed_after_load)
-
-    # ------------------------------------------------------------------ packed inference weights
-    def packed_convs(self, sample: torch.Tensor, dtype: torch.dtype = torch.float32) -> PackedConvs:
-        """Convolution runner with oneDNN-prepacked weights for ``sample``'s shape (CPU only).
-
-        Weights are packed on first use and repacked whenever a convolution's parameters change
-        (optimizer step, EMA update, ``load_state_dict``, ``.to()``), so the runner always computes
-        with the current weights. ``train()`` and loading a state dict also free the packed copies.
-        """
-        if sample.device.type != "cpu":
-            raise ValueError(f"oneDNN packed convolutions run on the CPU; the sample is on {sample.device}")
-        packed = self._packed.get(dtype)
-        if packed is None:
-            self._packed.clear()  # one dtype at a time: each packed copy is as large as the weights
-            packed = self._packed[dtype] = PackedConvs(dtype)
-        return packed.begin(tuple(sample.shape))
-
-    def num_packed_convs(self) -> int:
-        """Convolutions currently served from packed weights (0 until a packed call ran)."""
-        return sum(len(p) for p in self._packed.values())
-
-    def clear_packed(self) -> None:
-        """Free the packed inference weights (they are rebuilt on the next packed call)."""
-        for packed in self._packed.values():
-            packed.clear()
-        self._packed.clear()
-
-    def train(self, mode: bool = True):
-        self.clear_packed()
-        return super().train(mode)
-
-    def __getstate__(self):
-        # deepcopy (EMA) and pickling skip the packed copies: oneDNN's opaque tensors have no storage
-        state = dict(super().__getstate__())
-        state["_packed"] = {}
-        return state
+        self._init_packed_weights()  # oneDNN inference copies of the conv weights, never in state_dict
 
     def _cond(self, timesteps: torch.Tensor, global_cond: torch.Tensor) -> torch.Tensor:
         if timesteps.dim() == 0:
