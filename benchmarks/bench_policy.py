@@ -12,6 +12,12 @@ Diffusion U-Net variants: eager (diffusion_policy's per-step path), film (FiLM p
 convolutions), optimized (the default: FiLM precomputed + oneDNN-prepacked float32 convolutions
 on a CPU), optimized_fp16 / optimized_bf16 (opt-in inference_dtype float16 / bfloat16: half the
 weight bytes, rounded weights and activations; their action differences are printed).
+
+Training variants (one AdamW + EMA step at batch 32): eager (PyTorch's own convolution gradients,
+single-tensor AdamW, per-parameter EMA: diffusion_policy's step), fused (fused AdamW + foreach EMA),
+optimized (the default: fused + GEMM convolution gradients where oneDNN's are slow, equal up to
+float32 summation order; their gradient difference is printed), optimized_bf16 (opt-in bfloat16
+autocast of the image encoder, channels-last).
 """
 from __future__ import annotations
 
@@ -32,6 +38,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from diffusion_policy.common.normalizer import LinearNormalizer, SingleFieldLinearNormalizer  # noqa: E402
 from diffusion_policy.model.common.packed_conv import onednn_available  # noqa: E402
+from diffusion_policy.model.conv_weight_grad import use_native_weight_grad  # noqa: E402
 from diffusion_policy.model.diffusion.ema import EMAModel  # noqa: E402
 from diffusion_policy.policy.diffusion_unet import DiffusionUnetPolicy  # noqa: E402
 from diffusion_policy.policy.ibc_dfo import IbcDfoPolicy  # noqa: E402
@@ -264,11 +271,12 @@ def bench_training(name, spec, args, device, out_rows):
     batch = synthetic_batch(meta, bs, horizon, device)
     batch["obs"] = {k: v[:, :max(n_obs, 1)].contiguous() for k, v in batch["obs"].items()}
     fused = fused_available(device)
-    variants = {"eager": dict(policy={}, fused=False, ema="reference"),
-                "optimized": dict(policy={}, fused=fused, ema="foreach")}
+    variants = {"eager": dict(policy={}, fused=False, ema="reference", convs="native"),
+                "fused": dict(policy={}, fused=fused, ema="foreach", convs="native"),
+                "optimized": dict(policy={}, fused=fused, ema="foreach", convs="gemm")}
     if args.bf16:
         variants["optimized_bf16"] = dict(policy=dict(encoder_autocast="bfloat16", channels_last=True),
-                                          fused=fused, ema="foreach")
+                                          fused=fused, ema="foreach", convs="gemm")
     torch.manual_seed(0)
     base = build(spec, batch, device)
     states = {}
@@ -276,6 +284,8 @@ def bench_training(name, spec, args, device, out_rows):
         policy = base if vname == "eager" else build(spec, batch, device, **v["policy"])
         if policy is not base:
             policy.load_state_dict(base.state_dict())
+        if v["convs"] == "native":
+            use_native_weight_grad(policy)
         policy.train()
         opt = torch.optim.AdamW(policy.parameters(), lr=1e-4, weight_decay=1e-6, fused=v["fused"] or None)
         ema = EMAModel(policy)
@@ -295,11 +305,14 @@ def bench_training(name, spec, args, device, out_rows):
     # correctness: from identical weights, one step of each fp32 variant gives the same loss,
     # weights and EMA (fused AdamW and foreach EMA are the same arithmetic, reordered)
     losses = {v: train_step(v, seed=7) for v in variants}
+    g_eager = torch.cat([p.grad.flatten() for p in states["eager"][0].parameters() if p.grad is not None])
+    g_opt = torch.cat([p.grad.flatten() for p in states["optimized"][0].parameters() if p.grad is not None])
     p_eager = torch.cat([p.detach().flatten() for p in states["eager"][0].parameters()])
     p_opt = torch.cat([p.detach().flatten() for p in states["optimized"][0].parameters()])
     e_eager = torch.cat([p.flatten() for p in states["eager"][3].averaged_model.parameters()])
     e_opt = torch.cat([p.flatten() for p in states["optimized"][3].averaged_model.parameters()])
     check = dict(loss_diff=abs(losses["eager"] - losses["optimized"]),
+                 grad_max_rel_diff=float((g_eager - g_opt).abs().max() / g_eager.abs().max()),
                  weight_max_abs_diff=float((p_eager - p_opt).abs().max()),
                  ema_max_abs_diff=float((e_eager - e_opt).abs().max()))
     if "optimized_bf16" in losses:
@@ -341,12 +354,14 @@ def summary(rows: list[dict]) -> None:
                 print(f"predict_action {r['policy']:<15} {r['device']:<5} {tag:<12} {opt}")
         else:
             line = (f"train step     {r['policy']:<15} {r['device']:<5} batch {r['batch']:<6} eager "
-                    f"{r['eager_p50_ms']:8.0f} ms ({r['eager_samples_per_s']:.1f}/s)  optimized "
+                    f"{r['eager_p50_ms']:8.0f} ms ({r['eager_samples_per_s']:.1f}/s)  fused AdamW+EMA "
+                    f"{r['fused_p50_ms']:8.0f} ms x{r['fused_speedup']:.2f}  optimized "
                     f"{r['optimized_p50_ms']:8.0f} ms ({r['optimized_samples_per_s']:.1f}/s) x{r['optimized_speedup']:.2f}")
             if "optimized_bf16_p50_ms" in r:
                 line += (f"  +bf16 encoder {r['optimized_bf16_p50_ms']:8.0f} ms x{r['optimized_bf16_speedup']:.2f}"
                          f" (loss rel diff {r['bf16_loss_rel_diff']:.1e})")
-            line += f"  weights max|diff| {r['weight_max_abs_diff']:.1e}"
+            line += (f"  loss |diff| {r['loss_diff']:.1e}, grads max rel diff {r['grad_max_rel_diff']:.1e}, "
+                     f"weights max|diff| {r['weight_max_abs_diff']:.1e}")
             print(line)
 
 

@@ -117,3 +117,24 @@ def test_training_a_unet_with_gemm_gradients_lowers_the_loss():
         opt.step()
         losses.append(float(loss.detach()))
     assert losses[-1] < 0.2 * losses[0]
+
+
+def test_autocast_runs_the_native_kernels():
+    conv = use_gemm_weight_grad(nn.Conv2d(4, 4, 3, padding=1))
+    x = torch.randn(2, 4, 3, 3, requires_grad=True)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        y = conv(x)
+    assert y.dtype == torch.bfloat16 and "GemmGradConv" not in type(y.grad_fn).__name__
+    y.float().sum().backward()
+    assert conv.weight.grad.dtype == torch.float32
+
+
+def test_policy_models_train_with_gemm_gradients_by_default():
+    from diffusion_policy.model.vision.obs_encoder import ObsEncoder
+
+    meta = {"obs": {"cam": {"shape": [3, 32, 32], "type": "rgb"}, "q": {"shape": [2], "type": "low_dim"}},
+            "action": {"shape": [5]}}
+    for model in (ConditionalUnet1D(5, 8, 8, (16, 32), 5, 8), ObsEncoder(meta, crop_shape=(28, 28))):
+        kinds = {type(m) for m in model.modules()}
+        assert kinds & {GemmGradConv1d, GemmGradConv2d}
+        assert nn.Conv1d not in kinds and nn.Conv2d not in kinds

@@ -105,6 +105,8 @@ class _GemmGradConv(torch.autograd.Function):
 def _use_gemm(conv: nn.Module, x: torch.Tensor, weight: torch.Tensor) -> bool:
     if x.device.type != "cpu" or not (torch.is_grad_enabled() and weight.requires_grad):
         return False
+    if torch.is_autocast_enabled("cpu") or x.dtype != weight.dtype:  # mixed precision: native
+        return False
     positions = 1
     for i, size in enumerate(x.shape[2:]):
         positions *= _out_size(size, conv.kernel_size[i], conv.stride[i], conv.padding[i], conv.dilation[i])

@@ -17,6 +17,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from diffusion_policy.model.common.packed_conv import ConvRunner, PackedWeights, run_conv
+from diffusion_policy.model.conv_weight_grad import use_gemm_weight_grad
 
 
 class SinusoidalPosEmb(nn.Module):
@@ -123,6 +124,7 @@ class ConditionalUnet1D(PackedWeights, nn.Module):
                                         nn.Conv1d(start, int(input_dim), 1))
         self.res_blocks = [m for m in self.modules() if isinstance(m, ConditionalResidualBlock1D)]
         self._n_levels = len(in_out)
+        use_gemm_weight_grad(self)  # CPU training: GEMM gradients where oneDNN's are slow (same math)
         self._init_packed_weights()  # oneDNN inference copies of the conv weights, never in state_dict
 
     def _cond(self, timesteps: torch.Tensor, global_cond: torch.Tensor) -> torch.Tensor:

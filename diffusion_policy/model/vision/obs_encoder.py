@@ -13,6 +13,7 @@ import torch
 import torch.nn as nn
 
 from diffusion_policy.model.common.packed_conv import ConvRunner, PackedWeights, run_conv
+from diffusion_policy.model.conv_weight_grad import use_gemm_weight_grad
 from diffusion_policy.model.vision.resnet import resnet18_trunk, run_trunk
 from diffusion_policy.model.vision.spatial_softmax import SpatialSoftmax
 
@@ -201,6 +202,7 @@ class ObsEncoder(PackedWeights, nn.Module):
                 # checkpoints (safetensors) want contiguous tensors: hand out NCHW copies
                 self._register_state_dict_hook(_contiguous_state)
         self.out_dim = len(self.rgb_keys) * self.feature_dim + sum(shapes[k][0] for k in self.low_dim_keys)
+        use_gemm_weight_grad(self)  # CPU training: GEMM gradients where oneDNN's are slow (same math)
         self._init_packed_weights()
 
     def _crop(self, x: torch.Tensor) -> torch.Tensor:
