@@ -12,7 +12,7 @@ from hydra.utils import instantiate
 from omegaconf import OmegaConf
 
 from diffusion_policy.common.normalizer import LinearNormalizer, SingleFieldLinearNormalizer
-from diffusion_policy.model.common.packed_conv import PackedConv
+from diffusion_policy.model.common.packed_conv import PackedConv, PackedConvs
 from diffusion_policy.model.diffusion.ema import EMAModel
 from diffusion_policy.model.vision.obs_encoder import ObsEncoder, ShapeMetaError
 from diffusion_policy.policy.base import Policy
@@ -311,6 +311,11 @@ def test_packed_conv_equals_the_module_for_every_conv_kind_and_batch():
             half = PackedConv(conv, torch.Size(shape), torch.bfloat16)(x)
             assert half.dtype == torch.float32
             torch.testing.assert_close(half, conv(x), atol=0.05, rtol=0.05)
+        built_here = torch.nn.Conv1d(6, 8, 5, padding=2)  # inference tensors: no version counter
+        runner = PackedConvs(min_weight_bytes=0).begin("key")
+        x = torch.randn(2, 6, 16)
+        torch.testing.assert_close(runner(built_here, x), built_here(x), atol=1e-5, rtol=1e-5)
+        assert len(runner.begin("key")) == 1 and len(runner.begin("other key")) == 0
 
 
 # images large enough for a 2x2 trunk feature map, so the image features depend on the weights

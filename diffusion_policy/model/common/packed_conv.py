@@ -101,7 +101,9 @@ def run_conv(conv: nn.Module, x: torch.Tensor) -> torch.Tensor:
 
 
 def _signature(conv: nn.Module) -> tuple:
-    return tuple((p.data_ptr(), p._version) for p in conv.parameters(recurse=False))
+    # inference tensors (a model built under inference_mode) have no version counter; they cannot
+    # be trained, and a state-dict load into them still clears the cache (PackedWeights)
+    return tuple((p.data_ptr(), -1 if p.is_inference() else p._version) for p in conv.parameters(recurse=False))
 
 
 class PackedConvs:
