@@ -23,6 +23,7 @@ optimizer:  # AdamW
   betas: [0.95, 0.999]
   eps: 1.0e-8
   weight_decay: 1.0e-6
+  fused: auto               # auto | true | false: fused AdamW kernel (same update, one pass over the weights)
 
 ema:  # EMA of the weights, used for validation, rollouts and the shipped checkpoint
   enabled: false

@@ -5,6 +5,7 @@ replay buffer; train.py runs as a subprocess exactly as a user runs it.
 """
 from __future__ import annotations
 
+import copy
 import json
 import os
 import random
@@ -23,7 +24,8 @@ from diffusion_policy.common.checkpoint import (CheckpointError, flatten_state, 
                                                 read_checkpoint, save_checkpoint,
                                                 unflatten_state)
 from diffusion_policy.common.replay_buffer import ReplayBuffer
-from diffusion_policy.workspace.train_workspace import TopKCheckpoints
+from diffusion_policy.workspace.train_workspace import (TopKCheckpoints, TrainingConfigError,
+                                                       use_fused_adamw)
 
 REPO = Path(__file__).resolve().parents[1]
 CONFIG_DIR = REPO / "config"
@@ -316,6 +318,41 @@ def test_optimizer_and_rng_state_round_trip_without_pickle():
         assert torch.equal(opt2.state[p]["exp_avg"], opt.state[p]["exp_avg"])
     with pytest.raises(TypeError, match="without pickle"):
         flatten_state({"f": object()}, "state/", {})
+
+
+def test_fused_adamw_makes_the_loop_update_and_resumes_exactly():
+    torch.manual_seed(0)
+    cpu = torch.device("cpu")
+    assert use_fused_adamw("auto", cpu) is True  # this torch has the CPU kernel
+    loop, fused = torch.nn.Linear(64, 32), torch.nn.Linear(64, 32)
+    fused.load_state_dict(loop.state_dict())
+    kw = dict(lr=1e-2, betas=(0.95, 0.999), eps=1e-8, weight_decay=1e-6)
+    opt_loop = torch.optim.AdamW(loop.parameters(), **kw)
+    opt_fused = torch.optim.AdamW(fused.parameters(), **kw, fused=use_fused_adamw("auto", cpu))
+    x = torch.randn(16, 64)
+
+    def step(model, opt):
+        opt.zero_grad()
+        model(x).square().mean().backward()
+        opt.step()
+
+    for _ in range(5):
+        step(loop, opt_loop)
+        step(fused, opt_fused)
+    for a, b in zip(loop.parameters(), fused.parameters()):
+        torch.testing.assert_close(b, a, rtol=1e-6, atol=1e-7)
+    tensors = {}
+    skel = flatten_state({"optimizer": opt_fused.state_dict()}, "state/", tensors)
+    resumed_model = copy.deepcopy(fused)
+    resumed = torch.optim.AdamW(resumed_model.parameters(), **kw, fused=True)
+    resumed.load_state_dict(unflatten_state(json.loads(json.dumps(skel)), tensors)["optimizer"])
+    step(fused, opt_fused)
+    step(resumed_model, resumed)
+    for a, b in zip(fused.parameters(), resumed_model.parameters()):
+        assert torch.equal(a, b)
+    assert use_fused_adamw(False, cpu) is None
+    with pytest.raises(TrainingConfigError, match="optimizer.fused"):
+        use_fused_adamw("yes", cpu)
 
 
 def test_topk_keeps_the_best_k_and_reports_evictions():

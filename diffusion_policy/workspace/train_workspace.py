@@ -84,6 +84,29 @@ def move_to(module: torch.nn.Module, device: torch.device) -> torch.nn.Module:
     return module.to(device)
 
 
+def fused_adamw_available(device: torch.device) -> bool:
+    """This torch build has the fused AdamW kernel for ``device`` (CPU and CUDA in torch >= 2.4)."""
+    try:
+        torch.optim.AdamW([torch.zeros(1, device=device, requires_grad=True)], fused=True)
+    except (RuntimeError, TypeError, ValueError):
+        return False
+    return True
+
+
+def use_fused_adamw(choice, device: torch.device) -> bool | None:
+    """``optimizer.fused`` -> AdamW's ``fused`` argument. The fused kernel makes one pass over
+    all weights per step (the same update, a few times faster than the per-tensor loop on a
+    CPU); ``auto`` takes it where the device has it, false keeps PyTorch's default."""
+    if isinstance(choice, str) and choice.lower() == "auto":
+        return True if fused_adamw_available(device) else None
+    if not isinstance(choice, bool):
+        raise TrainingConfigError(f"optimizer.fused is {choice!r}; use auto, true or false")
+    if choice and not fused_adamw_available(device):
+        raise TrainingConfigError(f"optimizer.fused=true but this torch has no fused AdamW for "
+                                  f"{device}; set optimizer.fused=auto or false")
+    return True if choice else None
+
+
 def seed_everything(seed: int) -> None:
     random.seed(seed)
     np.random.seed(seed)
@@ -331,7 +354,8 @@ class TrainWorkspace:
         node = self.cfg.optimizer
         params = [p for p in policy.parameters() if p.requires_grad]
         return torch.optim.AdamW(params, lr=node.lr, betas=tuple(node.betas), eps=node.eps,
-                                 weight_decay=node.weight_decay)
+                                 weight_decay=node.weight_decay,
+                                 fused=use_fused_adamw(node.get("fused", "auto"), self.device))
 
     def optimizer_steps_per_epoch(self, train_loader) -> int:
         n = len(train_loader)
