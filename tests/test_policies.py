@@ -14,7 +14,7 @@ from omegaconf import OmegaConf
 from diffusion_policy.common.normalizer import LinearNormalizer, SingleFieldLinearNormalizer
 from diffusion_policy.model.common.packed_conv import PackedConv, PackedConvs
 from diffusion_policy.model.diffusion.ema import EMAModel
-from diffusion_policy.model.vision.obs_encoder import ObsEncoder, ShapeMetaError
+from diffusion_policy.model.vision.obs_encoder import ObsEncoder, ShapeMetaError, crop_images
 from diffusion_policy.policy.base import Policy
 from diffusion_policy.policy.diffusion_unet import DiffusionUnetPolicy
 from diffusion_policy.policy.ibc_dfo import IbcDfoPolicy
@@ -433,6 +433,17 @@ def test_encoder_groupnorm_only_crops_and_shared_trunk():
     assert not torch.allclose(f1, shared(obs))  # random crop in training
     assert f1.shape == (3, 134) and torch.equal(f1[:, 128:], obs["q"])
 
+
+
+def test_random_crop_cuts_the_drawn_windows():
+    images = torch.rand(5, 3, 12, 10)
+    crop = crop_images(images, (8, 7), random=True, generator=torch.Generator().manual_seed(3))
+    g = torch.Generator().manual_seed(3)  # the same draws: tops, then lefts
+    tops, lefts = torch.randint(0, 5, (5,), generator=g), torch.randint(0, 4, (5,), generator=g)
+    assert crop.shape == (5, 3, 8, 7)
+    for i in range(5):
+        assert torch.equal(crop[i], images[i, :, tops[i]:tops[i] + 8, lefts[i]:lefts[i] + 7])
+    assert torch.equal(crop_images(images, (8, 7), random=False), images[:, :, 2:10, 1:8])
 
 @pytest.mark.parametrize("mutate, words", [
     (lambda o: o.update(unknown_rgb=o["left_rgb"]), "unknown_rgb"),

@@ -117,6 +117,9 @@ def crop_images(images: torch.Tensor, crop_hw: tuple[int, int], random: bool,
     device = images.device
     top = torch.randint(0, h - ch + 1, (n,), device=device, generator=generator)
     left = torch.randint(0, w - cw + 1, (n,), device=device, generator=generator)
+    if device.type == "cpu":  # one block copy per image: several times faster than a gather
+        return torch.stack([images[i, :, t:t + ch, l:l + cw]
+                            for i, (t, l) in enumerate(zip(top.tolist(), left.tolist()))])
     rows = (top[:, None] + torch.arange(ch, device=device))[:, None, :, None]
     cols = (left[:, None] + torch.arange(cw, device=device))[:, None, None, :]
     batch = torch.arange(n, device=device)[:, None, None, None]
