@@ -6,8 +6,9 @@ time of the forward pass, and its input gradient of a strided convolution is as 
 matrix product with the unfolded input (im2col) or its adjoint (col2im), which MKL runs near peak.
 ``GemmGradConv1d`` / ``GemmGradConv2d`` keep the native forward (bit for bit) and swap the backward
 only on the CPU and only where the output has at most ``max_positions`` positions; the gradients
-equal the native ones up to float32 summation order. They are drop-in ``nn.Conv1d`` / ``nn.Conv2d`` subclasses (same
-parameters, same state_dict); ``use_gemm_weight_grad(module)`` converts a model in place and
+equal the native ones up to float32 summation order (closer than oneDNN's own 1- vs 2-thread
+results). They are drop-in ``nn.Conv1d`` / ``nn.Conv2d`` subclasses (same parameters, same
+state_dict); ``use_gemm_weight_grad(module)`` converts a model in place and
 ``use_native_weight_grad(module)`` converts it back. Never changes a forward result.
 """
 from __future__ import annotations
@@ -17,9 +18,9 @@ import torch.nn as nn
 import torch.nn.functional as F
 from torch.autograd.function import once_differentiable
 
-# Output positions (L or H*W) up to which the GEMM wins on an AVX-512 CPU with oneDNN 3.x:
-# measured 3-5x faster at 4-8 positions (U-Net), 1.4x at 9 (ResNet layer4), a tie at 16 and
-# slower from 36 (ResNet layer3) on, where oneDNN's own kernel is good.
+# Output positions (L or H*W) up to which the GEMMs win on an AVX-512 CPU with oneDNN 3.x (CPU
+# time, one thread): weight gradient 4.4x faster at 4 positions (U-Net 1024 channels), 1.8x at 8,
+# 1.3x at 9 (ResNet layer4), a tie at 16 and 2x slower from 36 (ResNet layer3) on.
 MAX_POSITIONS = 16
 
 
