@@ -21,7 +21,7 @@ def _pair(dim, k, s, p, d, bias, dtype):
     cls = nn.Conv1d if dim == 1 else nn.Conv2d
     native = cls(6, 5, k, s, p, d, bias=bias).to(dtype)
     gemm = use_gemm_weight_grad(copy.deepcopy(native))
-    gemm.max_positions = 10 ** 6  # exercise the GEMM path at every size
+    gemm.max_positions, gemm.min_weight_numel = 10 ** 6, 0  # exercise the GEMM path at every size
     return native, gemm
 
 
@@ -46,8 +46,25 @@ def test_forward_is_bitwise_native_and_gradients_match_in_float64(dim, k, s, p, 
         torch.testing.assert_close(b, a, rtol=1e-12, atol=1e-12)
 
 
-def test_large_outputs_and_inference_use_the_native_kernels():
+def _uses_gemm(out: torch.Tensor) -> bool:
+    """Whether a GemmGradConv backward node lies in ``out``'s autograd graph."""
+    seen, todo = set(), [out.grad_fn]
+    while todo:
+        node = todo.pop()
+        if node is None or node in seen:
+            continue
+        seen.add(node)
+        if "GemmGradConv" in type(node).__name__:
+            return True
+        todo += [n for n, _ in node.next_functions]
+    return False
+
+
+def test_small_weights_large_outputs_and_inference_use_the_native_kernels():
+    tiny = use_gemm_weight_grad(nn.Conv2d(4, 4, 3))  # 144 weights < min_weight_numel
+    assert not _uses_gemm(tiny(torch.randn(2, 4, 3, 3, requires_grad=True)))
     conv = use_gemm_weight_grad(nn.Conv2d(4, 4, 3, padding=1))
+    conv.min_weight_numel = 0
     x = torch.randn(2, 4, 8, 8, requires_grad=True)  # 64 output positions > max_positions
     assert "GemmGradConv" not in type(conv(x).grad_fn).__name__
     small = torch.randn(2, 4, 3, 3)
@@ -88,23 +105,27 @@ def _assert_same_training_step(native, gemm, loss_fn):
 
 def test_unet_and_resnet_gradients_match_native_in_float32():
     torch.manual_seed(0)
-    unet = use_gemm_weight_grad(ConditionalUnet1D(5, 24, 16, (32, 64, 128), 5, 8))
+    unet = use_gemm_weight_grad(ConditionalUnet1D(5, 24, 16, (32, 64, 256), 5, 8))
     native_unet = use_native_weight_grad(copy.deepcopy(unet))
     sample, cond = torch.randn(4, 16, 5), torch.randn(4, 24)
     steps = torch.randint(0, 100, (4,))
-    assert any(isinstance(m, GemmGradConv1d) for m in unet.modules())
+    assert _uses_gemm(unet(sample, steps, cond))  # the 256-channel blocks at horizon 4
     _assert_same_training_step(native_unet, unet, lambda m: m(sample, steps, cond).square().mean())
 
     trunk = use_gemm_weight_grad(resnet18_trunk())
     native_trunk = use_native_weight_grad(copy.deepcopy(trunk))
     images = torch.rand(2, 3, 48, 48)  # layer4 at 2x2: GEMM gradients there
+    assert _uses_gemm(trunk(images))
     _assert_same_training_step(native_trunk, trunk, lambda m: m(images).square().mean())
 
 
 def test_training_a_unet_with_gemm_gradients_lowers_the_loss():
     torch.manual_seed(0)
     unet = use_gemm_weight_grad(ConditionalUnet1D(5, 8, 8, (16, 32), 5, 8))
-    assert any(isinstance(m, GemmGradConv1d) for m in unet.modules())
+    for m in unet.modules():
+        if isinstance(m, GemmGradConv1d):
+            m.min_weight_numel = 0  # a model small enough to train in seconds, on the GEMM path
+    assert _uses_gemm(unet(torch.zeros(2, 16, 5), torch.zeros(2, dtype=torch.long), torch.randn(2, 8)))
     cond = torch.randn(8, 8)
     target = torch.sin(torch.linspace(0, 3, 16))[None, :, None] * cond[:, None, :5]
     steps = torch.zeros(8, dtype=torch.long)

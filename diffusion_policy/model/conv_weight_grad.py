@@ -5,7 +5,8 @@ U-Net's 1024-channel blocks at horizon 4, ResNet-18's last stage at 3x3): there 
 time of the forward pass, and its input gradient of a strided convolution is as slow. Both are one
 matrix product with the unfolded input (im2col) or its adjoint (col2im), which MKL runs near peak.
 ``GemmGradConv1d`` / ``GemmGradConv2d`` keep the native forward (bit for bit) and swap the backward
-only on the CPU and only where the output has at most ``max_positions`` positions; the gradients
+only on the CPU, only for weights of at least ``min_weight_numel`` elements and only where the
+output has at most ``max_positions`` positions; the gradients
 equal the native ones up to float32 summation order (closer than oneDNN's own 1- vs 2-thread
 results). They are drop-in ``nn.Conv1d`` / ``nn.Conv2d`` subclasses (same parameters, same
 state_dict); ``use_gemm_weight_grad(module)`` converts a model in place and
@@ -22,6 +23,9 @@ from torch.autograd.function import once_differentiable
 # time, one thread): weight gradient 4.4x faster at 4 positions (U-Net 1024 channels), 1.8x at 8,
 # 1.3x at 9 (ResNet layer4), a tie at 16 and 2x slower from 36 (ResNet layer3) on.
 MAX_POSITIONS = 16
+# Smaller convolutions keep oneDNN's kernels: their GEMMs are too small to pay for the extra
+# autograd node and copies (a [32, 64, 128] U-Net trained 15% slower with them everywhere).
+MIN_WEIGHT_NUMEL = 100_000
 
 
 def _out_size(size: int, k: int, s: int, p: int, d: int) -> int:
@@ -108,6 +112,8 @@ def _use_gemm(conv: nn.Module, x: torch.Tensor, weight: torch.Tensor) -> bool:
         return False
     if torch.is_autocast_enabled("cpu") or x.dtype != weight.dtype:  # mixed precision: native
         return False
+    if weight.numel() < conv.min_weight_numel:
+        return False
     positions = 1
     for i, size in enumerate(x.shape[2:]):
         positions *= _out_size(size, conv.kernel_size[i], conv.stride[i], conv.padding[i], conv.dilation[i])
@@ -118,6 +124,7 @@ class GemmGradConv1d(nn.Conv1d):
     """``nn.Conv1d`` whose CPU weight gradient is a GEMM where the output is short (see module doc)."""
 
     max_positions = MAX_POSITIONS
+    min_weight_numel = MIN_WEIGHT_NUMEL
 
     def _conv_forward(self, input, weight, bias):
         if _use_gemm(self, input, weight):
@@ -129,6 +136,7 @@ class GemmGradConv2d(nn.Conv2d):
     """``nn.Conv2d`` whose CPU weight gradient is a GEMM where the output is small (see module doc)."""
 
     max_positions = MAX_POSITIONS
+    min_weight_numel = MIN_WEIGHT_NUMEL
 
     def _conv_forward(self, input, weight, bias):
         if _use_gemm(self, input, weight):
