@@ -362,6 +362,9 @@ def summary(rows: list[dict]) -> None:
                          f" (loss rel diff {r['bf16_loss_rel_diff']:.1e})")
             line += (f"  loss |diff| {r['loss_diff']:.1e}, grads max rel diff {r['grad_max_rel_diff']:.1e}, "
                      f"weights max|diff| {r['weight_max_abs_diff']:.1e}")
+            # on a shared machine the process CPU time is the steadier figure (with --threads 1)
+            line += (f"  [process CPU p50: eager {r['eager_cpu_p50_ms']:.0f}, fused {r['fused_cpu_p50_ms']:.0f}, "
+                     f"optimized {r['optimized_cpu_p50_ms']:.0f} ms]")
             print(line)
 
 
