@@ -64,6 +64,8 @@ def make_store(path: Path, image: bool) -> Path:
                 "robot_eef_pos": pos, "jaw_state": jaws,
                 "oracle_left_leg_pos": np.repeat(goal[None], EPISODE_LEN, 0),
                 "oracle_right_leg_pos": np.repeat(-goal[None], EPISODE_LEN, 0)}
+        data["oracle_left_leg_from_tcp"] = data["oracle_left_leg_pos"] - pos
+        data["oracle_right_leg_from_tcp"] = data["oracle_right_leg_pos"] - pos
         if image:
             for key in ("eye_in_hand_rgb", "left_rgb", "right_rgb"):
                 data[key] = rng.integers(0, 255, (EPISODE_LEN, IMAGE_HW, IMAGE_HW, 3), np.uint8)
@@ -109,7 +111,9 @@ def lowdim_obs(batch: int = 3, n_obs_steps: int = 2) -> dict:
             "robot_eef_pos": 0.5 + 0.1 * torch.randn(batch, n_obs_steps, 3, generator=g),
             "jaw_state": torch.zeros(batch, n_obs_steps, 2),
             "oracle_left_leg_pos": 0.1 * torch.randn(batch, n_obs_steps, 3, generator=g),
-            "oracle_right_leg_pos": 0.1 * torch.randn(batch, n_obs_steps, 3, generator=g)}
+            "oracle_right_leg_pos": 0.1 * torch.randn(batch, n_obs_steps, 3, generator=g),
+            "oracle_left_leg_from_tcp": 0.1 * torch.randn(batch, n_obs_steps, 3, generator=g),
+            "oracle_right_leg_from_tcp": 0.1 * torch.randn(batch, n_obs_steps, 3, generator=g)}
 
 
 # --------------------------------------------------------------------------------------------
