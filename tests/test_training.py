@@ -171,6 +171,25 @@ def test_multirun_sweeps_seeds_into_separate_run_dirs(stores, tmp_path):
     assert seeds == [0, 1]
 
 
+def test_every_frame_is_the_current_observation_of_some_window(stores):
+    """Episodes end at the hand-over to the rehang: their last frames (second jaw closing, both
+    held) must reach training as observations, with the final action repeated past the end."""
+    from diffusion_policy.dataset.replay_dataset import ReplayDataset
+
+    meta = {"obs": {"robot_eef_pos": {"shape": [3], "type": "low_dim"},
+                    "jaw_state": {"shape": [2], "type": "low_dim"}}, "action": {"shape": [5]}}
+    rb = ReplayBuffer.create_from_path(stores["lowdim"], mode="r")
+    for horizon, n_obs, n_act in ((16, 2, 8), (10, 10, 1), (2, 2, 1)):
+        ds = ReplayDataset(stores["lowdim"], meta, horizon=horizon, n_obs_steps=n_obs,
+                           n_action_steps=n_act)
+        assert ds.pad_after == max(n_act - 1, horizon - n_obs)
+        seen = {tuple(np.round(ds[i]["obs"]["robot_eef_pos"][-1].numpy(), 6)) for i in range(len(ds))}
+        frames = {tuple(np.round(p, 6)) for p in rb["robot_eef_pos"][:]}
+        assert frames <= seen, (horizon, n_obs, len(frames - seen))
+        last = ds[len(ds) - 1]  # the final window: its actions past the end repeat the last one
+        assert torch.equal(last["action"][-1], torch.as_tensor(rb["action"][-1]))
+
+
 def test_train_py_help():
     proc = subprocess.run([sys.executable, "train.py", "--help"], cwd=REPO, env=ENV,
                           capture_output=True, text=True, timeout=120)

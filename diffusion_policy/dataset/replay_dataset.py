@@ -94,9 +94,14 @@ def validate_shape_meta(shape_meta: Mapping, store_path: str | Path) -> dict:
 class ReplayDataset(torch.utils.data.Dataset):
     """Sequence windows of a demonstration store, shaped for :class:`Policy.compute_loss`.
 
-    ``horizon`` action steps per item, the first ``n_obs_steps`` observation frames;
-    ``pad_before``/``pad_after`` default to ``n_obs_steps - 1`` / ``n_action_steps - 1`` as in
-    diffusion_policy. ``max_train_episodes`` keeps a seeded subset of the training episodes
+    ``horizon`` action steps per item, the first ``n_obs_steps`` observation frames.
+    ``pad_before`` defaults to ``n_obs_steps - 1`` as in diffusion_policy; ``pad_after`` to
+    ``max(n_action_steps - 1, horizon - n_obs_steps)``, so that every frame of an episode is the
+    current observation of some window (actions past the end repeat the last one). ChicGrasp
+    episodes end at the hand-over to the scripted rehang, and their last frames (the second jaw
+    closing, both jaws held) are the ones the policy must get right; diffusion_policy's
+    ``n_action_steps - 1`` never shows the last ``horizon - n_obs_steps - n_action_steps + 1`` of
+    them (7 of a 16-step horizon), and policies trained that way reopened the second jaw. ``max_train_episodes`` keeps a seeded subset of the training episodes
     (demo-count ablations); validation episodes are never used for training or the normalizer.
     """
 
@@ -110,7 +115,8 @@ class ReplayDataset(torch.utils.data.Dataset):
         self.n_obs_steps = int(n_obs_steps)
         n_action_steps = int(n_action_steps) if n_action_steps is not None else 1
         self.pad_before = self.n_obs_steps - 1 if pad_before is None else int(pad_before)
-        self.pad_after = n_action_steps - 1 if pad_after is None else int(pad_after)
+        self.pad_after = (max(n_action_steps - 1, self.horizon - self.n_obs_steps)
+                          if pad_after is None else int(pad_after))
         self.obs_keys = list(self.shape_meta["obs"].keys())
         self.rgb_keys = [k for k in self.obs_keys if self.shape_meta["obs"][k].get("type") == "rgb"]
         self.lowdim_keys = [k for k in self.obs_keys if k not in self.rgb_keys]
