@@ -144,6 +144,34 @@ def test_unpublished_tail_is_ignored_and_overwritten(tmp_path):
     assert_episodes(rb)
 
 
+@pytest.mark.parametrize("leftover", ["subset", "superset", "other_shape"])
+def test_first_append_killed_between_array_creations_does_not_block_the_store(tmp_path, leftover):
+    """A kill during the very first append can leave some arrays and no episode: the next
+    writer must still append (the SIGKILL test hit this under load)."""
+    path = tmp_path / "first.zarr"
+    ReplayBuffer.create_empty_zarr(path)
+    root = zarr.open_group(str(path), mode="r+")
+    ep = make_episode(0)
+    if leftover == "subset":
+        keys = ["action", "robot_joint_pos"]
+    elif leftover == "superset":
+        keys = list(ep) + ["extra"]
+        ep_extra = {**ep, "extra": np.zeros((len(ep["action"]), 2), np.float32)}
+    else:
+        keys = ["action"]
+    for k in keys:
+        v = ep_extra[k] if leftover == "superset" else ep[k]
+        shape = (3, 7) if leftover == "other_shape" else (1,) + v.shape[1:]
+        root["data"].create_array(k, shape=shape, dtype=v.dtype)
+    rb = ReplayBuffer.create_from_path(path, mode="a")
+    assert rb.n_episodes == 0
+    rb.add_episode(make_episode(0))
+    rb.add_episode(make_episode(1))
+    rb = ReplayBuffer.create_from_path(path, mode="r")
+    assert rb.n_episodes == 2 and sorted(rb.keys()) == sorted(make_episode(0))
+    assert_episodes(rb)
+
+
 def _write_dp_v2_store(root_or_store, n_eps=3):
     """A store laid out as real-stanford/diffusion_policy writes it (zarr v2 format)."""
     root = zarr.open_group(root_or_store, mode="w", zarr_format=2)

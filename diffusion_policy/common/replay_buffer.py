@@ -291,11 +291,15 @@ class ReplayBuffer:
         except TypeError as e:
             raise ReplayBufferError(f"{_describe(self.path)}: episode meta is not JSON ({e}); "
                                     "use plain str/int/float/bool/list/dict values") from None
-        if self.n_episodes > 0 or self._data:
+        if self.n_episodes == 0 and self._data and self._backend == "zarr":
+            # arrays left by a first append that never published bind nothing: keep those this
+            # episode can extend, recreate the rest (a kill may land between two array creations)
+            self._drop_unpublished_arrays({
+                k for k, v in data.items() if k in self._data
+                and self._data_view(k).shape[1:] == v.shape[1:]
+                and np.dtype(self._data_view(k).dtype) == v.dtype})
+        elif self.n_episodes > 0 or self._data:
             expected = set(self._data)
-            if self.n_episodes == 0 and set(data) != expected and self._backend == "zarr":
-                self._drop_unpublished_arrays(set(data))  # leftovers of a crashed first append
-                expected = set(self._data)
             if set(data) != expected:
                 raise ReplayBufferError(
                     f"{_describe(self.path)}: episode keys {sorted(data)} differ from the store's "
