@@ -366,7 +366,8 @@ def test_jaw_commands_reach_the_sim_gripper_through_the_fake_board(sim_cell):
     obs = sim_cell.reset(seed=5)
     p = obs["robot_eef_pos"][-1]
     sim_cell.exec_actions(np.array([[*p, 1, 0]]), [sim_cell.now() + 0.1])
-    assert _wait_for(lambda: sim_cell.get_obs()["jaw_state"][-1].tolist() == [1, 0], 3.0)
+    # ~0.3 s on an idle machine; generous for a loaded one (the board and the sim are processes)
+    assert _wait_for(lambda: sim_cell.get_obs()["jaw_state"][-1].tolist() == [1, 0], 10.0)
     assert sim_cell.sim.info()["max_legs_clamped"] >= 0  # the sim is alive and scoring
 
 
@@ -692,7 +693,15 @@ def test_realsense_process_streams_resized_global_time_frames_and_writes_full_re
     try:
         video = tmp_path / "left.mp4"
         cam.start_video(str(video))
-        time.sleep(1.0)
+
+        def has_20_frames():
+            try:
+                return len(cam.ring.get_last_k(20)["rgb"]) == 20
+            except Exception:  # noqa: BLE001 - fewer frames than asked for
+                return False
+
+        time.sleep(1.0)  # ~30 frames at 30 Hz; a loaded machine may need longer
+        assert _wait_for(has_20_frames, 10.0)
         cam.stop_video()
         f = cam.ring.get_last_k(20)
         assert f["rgb"].shape == (20, 64, 64, 3) and f["rgb"].dtype == np.uint8
