@@ -120,28 +120,24 @@ def _use_gemm(conv: nn.Module, x: torch.Tensor, weight: torch.Tensor) -> bool:
     return positions <= conv.max_positions
 
 
-class GemmGradConv1d(nn.Conv1d):
+class _GemmGrad:
+    """Mixin for ``nn.Conv1d``/``nn.Conv2d``: GEMM weight gradient on the CPU where it pays."""
+
+    max_positions = MAX_POSITIONS
+    min_weight_numel = MIN_WEIGHT_NUMEL
+
+    def _conv_forward(self, input, weight, bias):
+        if _use_gemm(self, input, weight):
+            return _GemmGradConv.apply(input, weight, bias, self.stride, self.padding, self.dilation)
+        return super()._conv_forward(input, weight, bias)
+
+
+class GemmGradConv1d(_GemmGrad, nn.Conv1d):
     """``nn.Conv1d`` whose CPU weight gradient is a GEMM where the output is short (see module doc)."""
 
-    max_positions = MAX_POSITIONS
-    min_weight_numel = MIN_WEIGHT_NUMEL
 
-    def _conv_forward(self, input, weight, bias):
-        if _use_gemm(self, input, weight):
-            return _GemmGradConv.apply(input, weight, bias, self.stride, self.padding, self.dilation)
-        return super()._conv_forward(input, weight, bias)
-
-
-class GemmGradConv2d(nn.Conv2d):
+class GemmGradConv2d(_GemmGrad, nn.Conv2d):
     """``nn.Conv2d`` whose CPU weight gradient is a GEMM where the output is small (see module doc)."""
-
-    max_positions = MAX_POSITIONS
-    min_weight_numel = MIN_WEIGHT_NUMEL
-
-    def _conv_forward(self, input, weight, bias):
-        if _use_gemm(self, input, weight):
-            return _GemmGradConv.apply(input, weight, bias, self.stride, self.padding, self.dilation)
-        return super()._conv_forward(input, weight, bias)
 
 
 _GEMM = {nn.Conv1d: GemmGradConv1d, nn.Conv2d: GemmGradConv2d}
