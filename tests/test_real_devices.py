@@ -518,8 +518,10 @@ def test_terminal_restored_after_ctrl_c_in_a_child_process():
     import sys
 
     script = (
-        "import termios, time\n"
+        "import signal, termios, time\n"
         "from diffusion_policy.env.real.keyboard import TerminalKeys\n"
+        # a parent started in the background may pass SIGINT on ignored; Ctrl-C must interrupt
+        "signal.signal(signal.SIGINT, signal.default_int_handler)\n"
         "before = termios.tcgetattr(0)\n"
         "try:\n"
         "    with TerminalKeys(0):\n"
