@@ -234,6 +234,17 @@ def read_checkpoint(path: str | os.PathLike, device: str | torch.device = "cpu",
     return Checkpoint(path, config, state, model, ema or None)
 
 
+def check_policy_overrides(path, policy_cfg, overrides: Mapping[str, Any]) -> None:
+    """One-line KeyError when an override is not a key of the saved policy config (dotted ok)."""
+    from omegaconf import OmegaConf
+
+    cfg = policy_cfg if OmegaConf.is_config(policy_cfg) else OmegaConf.create(policy_cfg)
+    bad = [k for k in overrides if OmegaConf.select(cfg, k, default="__missing__") == "__missing__"]
+    if bad:
+        raise KeyError(f"policy override(s) {bad} are not keys of the saved policy config in "
+                       f"{path}; known keys: {', '.join(sorted(cfg.keys()))}")
+
+
 def load_policy(path: str | os.PathLike, device: str | torch.device = "cpu",
                 overrides: Mapping[str, Any] | None = None):
     """Rebuild a ready-to-run policy from a checkpoint.
@@ -251,10 +262,8 @@ def load_policy(path: str | os.PathLike, device: str | torch.device = "cpu",
         raise CheckpointError(f"{path} has no 'policy' node in its config; it was not written "
                               f"by the training workspace")
     policy_cfg = OmegaConf.create(ckpt.config["policy"])
+    check_policy_overrides(path, policy_cfg, overrides or {})
     for key, value in (overrides or {}).items():
-        if OmegaConf.select(policy_cfg, key, default="__missing__") == "__missing__":
-            raise KeyError(f"override {key!r} is not a key of the policy config saved in {path}; "
-                           f"known keys: {sorted(policy_cfg.keys())}")
         OmegaConf.update(policy_cfg, key, value, merge=False)
     policy = instantiate(policy_cfg)
     policy.load_state_dict(ckpt.inference_state)

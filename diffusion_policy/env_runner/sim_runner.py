@@ -181,14 +181,14 @@ def checkpoint_task_info(path: str) -> dict:
 
 
 def check_policy_overrides(path: str, overrides: Mapping[str, Any]) -> None:
-    """Raise one line when an override is not a key of the policy config saved in ``path``."""
-    from diffusion_policy.common.checkpoint import read_checkpoint
+    """Raise one line (ValueError) when an override is not a key of ``path``'s policy config."""
+    from diffusion_policy.common import checkpoint
 
-    saved = read_checkpoint(path, device="cpu", with_state=False).config.get("policy") or {}
-    bad = [k for k in overrides if k.split(".")[0] not in saved]
-    if bad:
-        raise ValueError(f"{path}: policy override(s) {bad} are not keys of the saved policy "
-                         f"config; known keys: {', '.join(sorted(saved))}")
+    saved = checkpoint.read_checkpoint(path, device="cpu", with_state=False).config.get("policy") or {}
+    try:
+        checkpoint.check_policy_overrides(path, saved, overrides)
+    except KeyError as e:
+        raise ValueError(e.args[0]) from None
 
 
 def _plain(x):
