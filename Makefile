@@ -44,7 +44,7 @@ clean-venv:
 QS_DEMOS ?= 50
 QS_STORE ?= data/demos/quickstart_lowdim.zarr
 QS_RUN ?= data/outputs/quickstart/train_diffusion_unet_lowdim
-QS_EVAL_N ?= 10
+QS_EVAL_N ?= 50
 QS_TRAIN_ARGS ?= training.num_epochs=300 dataloader.batch_size=64 'policy.down_dims=[32,64,128]' \
 	optimizer.lr=1e-3 training.lr_warmup_steps=200 training.val_every=50 training.checkpoint_every=50 \
 	training.rollout_every=0 dataloader.num_workers=0 val_dataloader.num_workers=0

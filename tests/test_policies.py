@@ -108,6 +108,62 @@ def test_diffusion_lowdim_overfits_and_keeps_action_contract():
     out["action"][0, 0, 0] = 0.0
 
 
+class _NoisyOracleDenoiser(torch.nn.Module):
+    """The exact noise for clean actions that all sit at -1 (the low edge of the normalized range,
+    where the grasp height lies), plus a Gaussian error like a trained network's."""
+
+    def __init__(self, alphas_cumprod, sigma):
+        super().__init__()
+        self.ac, self.sigma = alphas_cumprod, sigma
+
+    def forward(self, x, t, cond):
+        a = self.ac[int(t)]
+        return (x + a.sqrt()) / (1 - a).sqrt() + self.sigma * torch.randn_like(x)
+
+
+def test_clip_at_the_range_edge_biases_samples_and_the_default_margin_does_not():
+    """diffusion_policy clips the clean-sample estimate at +-1: for data at -1 that cuts off only
+    the downward errors and shifts every sample up by ~0.7 of its spread. The default 1.5 does not."""
+    shifts = {}
+    for clip_range in (1.0, 1.5):
+        torch.manual_seed(0)
+        policy = tiny_diffusion(clip_sample_range=clip_range, fast_inference=False, num_inference_steps=16)
+        assert policy.sampler.config.clip_sample_range == clip_range
+        policy.model = _NoisyOracleDenoiser(policy.sampler.alphas_cumprod, sigma=0.5)
+        x = policy._sample_reference(torch.zeros(512, 1), torch.randn(512, 16, 5))
+        shifts[clip_range] = float((x.mean() + 1) / x.std())
+    assert shifts[1.0] > 0.4 and abs(shifts[1.5]) < 0.05, shifts
+    assert tiny_diffusion().sampler.config.clip_sample_range == 1.5
+    with pytest.raises(ValueError, match="clip_sample_range must be > 0"):
+        tiny_diffusion(clip_sample_range=0)
+
+
+@pytest.mark.parametrize("kind", ["sample", "v_prediction"])
+def test_diffusion_prediction_types_train_on_their_own_targets(kind):
+    """compute_loss regresses the clean actions ('sample') or the velocity ('v_prediction',
+    diffusers' get_velocity), not the noise."""
+    torch.manual_seed(0)
+    batch = synthetic_batch(LOWDIM_META)
+    policy = tiny_diffusion(prediction_type=kind)
+    policy.set_normalizer(fit_normalizer(batch, LOWDIM_META))
+    seen = {}
+
+    def model(noisy, t, cond):
+        seen["t"] = t
+        return torch.zeros_like(noisy)
+
+    policy.model.forward = model
+    torch.manual_seed(1)
+    loss, _ = policy.compute_loss(batch)
+    torch.manual_seed(1)
+    target = policy.normalizer["action"].normalize(batch["action"][:, :16])
+    noise = torch.randn_like(target)
+    goal = target if kind == "sample" else policy.noise_scheduler.get_velocity(target, noise, seen["t"])
+    torch.testing.assert_close(loss, (goal ** 2).mean())
+    with pytest.raises(ValueError, match="prediction_type must be"):
+        tiny_diffusion(prediction_type="x0")
+
+
 def test_diffusion_image_fast_sampling_matches_per_step_path_and_state_roundtrip():
     torch.manual_seed(0)
     batch = synthetic_batch(IMAGE_META, batch_size=4)

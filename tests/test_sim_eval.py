@@ -522,6 +522,20 @@ def test_policy_overrides_reach_the_loaded_policy(tmp_path):
     assert len(proc.stderr.strip().splitlines()) == 1, proc.stderr
 
 
+def test_override_may_name_a_policy_argument_the_checkpoint_predates():
+    """A setting added after a checkpoint was written (absent from its saved config) can still be
+    set at load, because it is a constructor argument of the saved _target_; a typo cannot."""
+    from diffusion_policy.common.checkpoint import check_policy_overrides
+
+    saved = {"_target_": "diffusion_policy.policy.diffusion_unet.DiffusionUnetPolicy", "horizon": 16,
+             "scheduler": {"steps": 8}}
+    check_policy_overrides("old.ckpt", saved, {"clip_sample_range": 1.2, "horizon": 8, "scheduler.steps": 4})
+    with pytest.raises(KeyError, match=r"clip_sample_rang'\] are not keys of the saved policy config in old.ckpt"):
+        check_policy_overrides("old.ckpt", saved, {"clip_sample_rang": 1.2})
+    with pytest.raises(KeyError, match="not keys"):  # no importable target: saved keys only
+        check_policy_overrides("old.ckpt", {"_target_": "no.such.Policy", "horizon": 16}, {"clip_sample_range": 1})
+
+
 def test_eval_sim_ctrl_c_keeps_finished_episodes(tmp_path):
     import signal
     import time

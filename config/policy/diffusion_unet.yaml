@@ -15,6 +15,9 @@ beta_start: 0.0001
 beta_end: 0.02
 prediction_type: epsilon
 clip_sample: true
+# clip the clean-sample estimate to +-1.5 (normalized), not diffusion_policy's 1.0: the grasp height
+# is the data's lowest z (-1 after normalization), and a clip at 1.0 biases it upward
+clip_sample_range: 1.5
 
 # conditional U-Net
 down_dims: [256, 512, 1024]

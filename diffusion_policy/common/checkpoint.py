@@ -234,15 +234,37 @@ def read_checkpoint(path: str | os.PathLike, device: str | torch.device = "cpu",
     return Checkpoint(path, config, state, model, ema or None)
 
 
+def _target_params(target) -> set[str]:
+    """Named constructor arguments of a Hydra ``_target_`` (empty when it cannot be imported)."""
+    import importlib
+    import inspect
+
+    if not isinstance(target, str) or "." not in target:
+        return set()
+    module, _, name = target.rpartition(".")
+    try:
+        cls = getattr(importlib.import_module(module), name)
+        sig = inspect.signature(cls)
+    except (ImportError, AttributeError, TypeError, ValueError):
+        return set()
+    return {p.name for p in sig.parameters.values()
+            if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)}
+
+
 def check_policy_overrides(path, policy_cfg, overrides: Mapping[str, Any]) -> None:
-    """One-line KeyError when an override is not a key of the saved policy config (dotted ok)."""
+    """One-line KeyError when an override is neither a key of the saved policy config (dotted ok)
+    nor a constructor argument of its ``_target_`` (a setting added after the checkpoint was
+    written, which then takes its default unless overridden)."""
     from omegaconf import OmegaConf
 
     cfg = policy_cfg if OmegaConf.is_config(policy_cfg) else OmegaConf.create(policy_cfg)
-    bad = [k for k in overrides if OmegaConf.select(cfg, k, default="__missing__") == "__missing__"]
+    params = _target_params(cfg.get("_target_"))
+    bad = [k for k in overrides
+           if OmegaConf.select(cfg, k, default="__missing__") == "__missing__" and k not in params]
     if bad:
         raise KeyError(f"policy override(s) {bad} are not keys of the saved policy config in "
-                       f"{path}; known keys: {', '.join(sorted(cfg.keys()))}")
+                       f"{path} nor arguments of {cfg.get('_target_')}; known keys: "
+                       f"{', '.join(sorted(set(cfg.keys()) | params))}")
 
 
 def load_policy(path: str | os.PathLike, device: str | torch.device = "cpu",

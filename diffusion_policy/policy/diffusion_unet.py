@@ -30,6 +30,11 @@ class DiffusionUnetPolicy(nn.Module):
 
     ``jaw_head``: ablation in which the U-Net diffuses only x, y, z and a separate MLP on the same
     observation features predicts the jaw logits of every horizon step, trained with BCE.
+    ``clip_sample_range``: the sampler clips its clean-sample estimate to +-this in normalized
+    units. Actions are normalized by their limits, so the grasp height (the lowest z in every demo)
+    sits at -1: diffusion_policy's clip at 1.0 cuts off only the downward half of the estimate's
+    error there and biases every grasp upward (in the simulated cell +0.6 mm on average, with a tail
+    of grasps high enough to drop a leg); 1.5 leaves that margin while still stopping a diverging sample.
     ``fast_inference``: sample with FiLM precomputed once per call and cached schedules (same
     math as the per-step path, which stays available with ``fast_inference=False``).
     ``inference_backend`` (fast path only): ``"onednn"`` runs the U-Net's and the image trunks'
@@ -46,6 +51,7 @@ class DiffusionUnetPolicy(nn.Module):
                  num_inference_steps: int = 16, inference_scheduler: str = "ddim",
                  beta_schedule: str = "squaredcos_cap_v2", beta_start: float = 1e-4,
                  beta_end: float = 2e-2, prediction_type: str = "epsilon", clip_sample: bool = True,
+                 clip_sample_range: float = 1.5,
                  down_dims: Sequence[int] = (256, 512, 1024), kernel_size: int = 5, n_groups: int = 8,
                  diffusion_step_embed_dim: int = 128, cond_predict_scale: bool = True,
                  crop_shape: Sequence[int] | None = (84, 84), share_rgb_model: bool = False,
@@ -63,6 +69,10 @@ class DiffusionUnetPolicy(nn.Module):
                              f"exceeds horizon {horizon}; raise horizon or lower n_action_steps")
         if inference_scheduler not in ("ddim", "ddpm"):
             raise ValueError(f"inference_scheduler must be 'ddim' or 'ddpm', got {inference_scheduler!r}")
+        if prediction_type not in ("epsilon", "sample", "v_prediction"):
+            raise ValueError(f"prediction_type must be 'epsilon', 'sample' or 'v_prediction', got {prediction_type!r}")
+        if clip_sample and not clip_sample_range > 0:
+            raise ValueError(f"clip_sample_range must be > 0 (normalized units), got {clip_sample_range}")
         if inference_backend not in INFERENCE_BACKENDS:
             raise ValueError(f"inference_backend must be one of {INFERENCE_BACKENDS}, got {inference_backend!r}")
         packed_dtype(inference_dtype)  # validates the name
@@ -88,7 +98,7 @@ class DiffusionUnetPolicy(nn.Module):
                          if self.jaw_head_enabled else None)
         sched = dict(num_train_timesteps=int(num_train_timesteps), beta_start=float(beta_start),
                      beta_end=float(beta_end), beta_schedule=beta_schedule, clip_sample=bool(clip_sample),
-                     prediction_type=prediction_type)
+                     clip_sample_range=float(clip_sample_range), prediction_type=prediction_type)
         self.noise_scheduler = DDPMScheduler(variance_type="fixed_small", **sched)
         self.inference_scheduler_name = inference_scheduler
         self.sampler = (DDIMScheduler(set_alpha_to_one=True, steps_offset=0, **sched)
@@ -136,7 +146,9 @@ class DiffusionUnetPolicy(nn.Module):
         t = torch.randint(0, self.noise_scheduler.config.num_train_timesteps, (bsz,), device=target.device)
         noisy = self.noise_scheduler.add_noise(target, noise, t)
         pred = self.model(noisy, t, cond)
-        goal = noise if self.noise_scheduler.config.prediction_type == "epsilon" else target
+        kind = self.noise_scheduler.config.prediction_type
+        goal = (noise if kind == "epsilon" else target if kind == "sample"
+                else self.noise_scheduler.get_velocity(target, noise, t))
         diffusion_loss = F.mse_loss(pred, goal)
         log = {"diffusion_loss": float(diffusion_loss.detach())}
         loss = diffusion_loss
