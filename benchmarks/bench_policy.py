@@ -161,8 +161,32 @@ def diffusion_variants(device, bf16: bool) -> dict:
     return variants
 
 
+def weight_read_floor(policy, device, repeats: int = 5) -> dict:
+    """What reading the U-Net's weights once per denoising step costs at this machine's bandwidth.
+
+    At batch 1 every convolution of the 1-D U-Net is a skinny matrix product (16, 8 or 4 rows), so
+    its time is bounded below by streaming the weights from memory, not by FLOPs. The bandwidth is
+    that of a float32 matrix-vector product over a matrix as large as the U-Net (same cache
+    behaviour as the real weights): ``floor_ms`` = steps x U-Net bytes / that bandwidth.
+    """
+    n = sum(p.numel() for p in policy.model.parameters())
+    if torch.device(device).type != "cpu":
+        return {"unet_params_m": n / 1e6}
+    cols = 4096
+    w = torch.randn(max(1, n // cols), cols)
+    x = torch.randn(cols)
+    times = []
+    for _ in range(repeats + 1):
+        t0 = time.perf_counter()
+        torch.mv(w, x)
+        times.append(time.perf_counter() - t0)
+    gbps = w.numel() * 4 / float(np.median(times[1:])) / 1e9
+    return {"unet_params_m": n / 1e6, "unet_fp32_mb": n * 4 / 1e6, "read_gbps": gbps}
+
+
 def bench_diffusion_latency(policy, obs, args, device, out_rows):
     variants = diffusion_variants(device, args.bf16)
+    floor = weight_read_floor(policy, device)
 
     def call(settings):
         def run():
@@ -179,7 +203,9 @@ def bench_diffusion_latency(policy, obs, args, device, out_rows):
             preds[vname] = call(settings)()["action_pred"]
         r = interleaved({v: call(s) for v, s in variants.items()}, args.repeats, device)
         row = dict(kind="latency", policy="diffusion_unet", device=str(device), ddim_steps=steps,
-                   load1=os.getloadavg()[0], **flat(r))
+                   load1=os.getloadavg()[0], **flat(r), **floor)
+        if "read_gbps" in floor:  # float32 weights; half-width ones need half of it
+            row["weight_floor_fp32_ms"] = steps * floor["unet_fp32_mb"] / 1e3 / floor["read_gbps"] * 1e3
         for vname in variants:
             if vname == "eager":
                 continue
@@ -350,6 +376,11 @@ def summary(rows: list[dict]) -> None:
                     if f"{v}_p50_ms" in r:
                         print(f"{'':>48}{v:>14} {r[f'{v}_p50_ms']:8.1f} / {r[f'{v}_p95_ms']:8.1f}  "
                               f"x{r[f'{v}_speedup']:.2f}  max|diff| {r[f'{v}_max_abs_diff']:.1e}")
+                if "weight_floor_fp32_ms" in r:
+                    print(f"{'':>48}U-Net {r['unet_params_m']:.1f} M params ({r['unet_fp32_mb']:.0f} MB fp32): "
+                          f"reading them {r['ddim_steps']}x at {r['read_gbps']:.1f} GB/s (GEMV of that size) "
+                          f"takes {r['weight_floor_fp32_ms']:.0f} ms fp32, "
+                          f"{r['weight_floor_fp32_ms'] / 2:.0f} ms half-width")
             else:
                 print(f"predict_action {r['policy']:<15} {r['device']:<5} {tag:<12} {opt}")
         else:
