@@ -554,8 +554,9 @@ def test_sigterm_or_ctrl_c_stops_every_process_and_keeps_saved_episodes(tmp_path
             os.killpg(proc.pid, signal.SIGINT)
         _, rest = proc.communicate(timeout=60)
     finally:
-        if proc.poll() is None:
-            proc.kill()
+        if proc.poll() is None:  # the whole session: the device processes too
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(30)
     assert proc.returncode == 0, "".join(lines) + rest
     assert "interrupted" in rest
     assert _wait_for(lambda: not any(_alive(c) for c in children), 10.0), "orphaned processes"
