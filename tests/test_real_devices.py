@@ -518,10 +518,8 @@ def test_terminal_restored_after_ctrl_c_in_a_child_process():
     import sys
 
     script = (
-        "import signal, termios, time\n"
+        "import termios, time\n"
         "from diffusion_policy.env.real.keyboard import TerminalKeys\n"
-        # a parent started in the background may pass SIGINT on ignored; Ctrl-C must interrupt
-        "signal.signal(signal.SIGINT, signal.default_int_handler)\n"
         "before = termios.tcgetattr(0)\n"
         "try:\n"
         "    with TerminalKeys(0):\n"

@@ -236,16 +236,15 @@ def read_checkpoint(path: str | os.PathLike, device: str | torch.device = "cpu",
 
 def _target_params(target) -> set[str]:
     """Named constructor arguments of a Hydra ``_target_`` (empty when it cannot be imported)."""
-    import importlib
     import inspect
 
-    if not isinstance(target, str) or "." not in target:
+    from hydra.utils import get_class
+
+    if not isinstance(target, str):
         return set()
-    module, _, name = target.rpartition(".")
     try:
-        cls = getattr(importlib.import_module(module), name)
-        sig = inspect.signature(cls)
-    except (ImportError, AttributeError, TypeError, ValueError):
+        sig = inspect.signature(get_class(target))
+    except Exception:  # noqa: BLE001 - not a class Hydra can locate: only the saved keys count
         return set()
     return {p.name for p in sig.parameters.values()
             if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)}

@@ -101,8 +101,9 @@ class ReplayDataset(torch.utils.data.Dataset):
     episodes end at the hand-over to the scripted rehang, and their last frames (the second jaw
     closing, both jaws held) are the ones the policy must get right; diffusion_policy's
     ``n_action_steps - 1`` never shows the last ``horizon - n_obs_steps - n_action_steps + 1`` of
-    them (7 of a 16-step horizon), and policies trained that way reopened the second jaw. ``max_train_episodes`` keeps a seeded subset of the training episodes
-    (demo-count ablations); validation episodes are never used for training or the normalizer.
+    them (7 of a 16-step horizon), and policies trained that way reopened the second jaw.
+    ``max_train_episodes`` keeps a seeded subset of the training episodes (demo-count
+    ablations); validation episodes are never used for training or the normalizer.
     """
 
     def __init__(self, zarr_path: str, shape_meta: Mapping, horizon: int, n_obs_steps: int,
