@@ -399,8 +399,8 @@ def test_camera_stall_flags_the_episode(sim_cell):
         assert sim_cell.info()["flagged"]
     finally:
         sim_cell.sim.resume_camera("eye_in_hand_rgb")
-    sim_cell.reset(seed=7)
-    assert not sim_cell.info()["flagged"]
+    sim_cell.reset(seed=7)  # waits for the camera to stream again before clearing the faults
+    assert not sim_cell.info()["flagged"], sim_cell.info()["faults"]
 
 
 def test_protective_stop_is_flagged_and_recovered_on_request(sim_cell):

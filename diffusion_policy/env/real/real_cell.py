@@ -55,6 +55,7 @@ class RealCellConfig:
     rehang: dict = field(default_factory=dict)  # RehangConfig fields (real shackle position)
     lead_s: float = 0.25  # targets are handed to the controller this long before their time
     feeder_period_s: float = 0.01
+    ready_timeout_s: float = 5.0  # reset waits this long at most for every camera to stream again
 
     @classmethod
     def from_dict(cls, d) -> "RealCellConfig":
@@ -349,6 +350,12 @@ class RealCell:
         self.move_to(self.home_pos_m, timeout_s=options.get("timeout_s", 30.0))
         if self.sim is not None:
             self.sim.reset(seed=seed, exemplar=options.get("exemplar"))
+        # a camera that was stalling (a loose cable re-seated, a busy host) must be streaming again
+        # before the faults are cleared, or its last stale check latches onto the new trial; one
+        # that stays dead past the timeout is flagged again by the feeder, as it should be
+        deadline = time.time() + self.cfg.ready_timeout_s
+        while time.time() < deadline and any(cam.health()["stale"] for cam in self.cameras.values()):
+            time.sleep(0.02)
         self.jaws.clear_faults()
         with self._lock:
             self._faults.clear()
