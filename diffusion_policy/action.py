@@ -203,9 +203,17 @@ class RehangConfig:
     2. ``retreat``   up to ``transfer_z_m`` above the grasp: the hanging bird clears the table edge.
     3. ``transfer``  across at ``transfer_z_m`` to ``approach_offset_m`` before the shackle.
     4. ``approach``  to the same offset at hook height + ``hook_clearance_m``: legs above slots.
-    5. ``hook``      onto ``s``: the legs drop into the shackle slots.
+    5. ``hook``      onto ``s``: the legs drop into the shackle slots. The arm then holds ``s``
+                     for ``hook_dwell_s``, jaws still closed, so it has caught up with the target
+                     and the bird has stopped swinging before it is let go.
     6. ``release``   at ``s``, both jaws open; held for ``release_dwell_s`` so the valves vent.
     7. ``withdraw``  back along the approach offset and up by ``withdraw_up_m``, jaws open.
+
+    With ``entry="side"`` (slots that open sideways, towards ``approach_offset_m``) the legs go in
+    horizontally and are then set down, so the hocks rest on the slot plates before the jaws open
+    instead of falling onto them: ``transfer`` ends at the offset at hook height +
+    ``hook_clearance_m``, ``approach`` slides in to ``s + (0, 0, hook_clearance_m)`` (legs in
+    the slots, above the plates) and ``hook`` lowers onto ``s``.
 
     Each segment is a straight line with a rest-to-rest trapezoidal speed profile under
     ``max_speed_mps`` / ``max_accel_mps2`` (the lift uses ``lift_speed_mps``).
@@ -218,17 +226,24 @@ class RehangConfig:
     hook_clearance_m: float = 0.06
     withdraw_up_m: float = 0.08
     release_dwell_s: float = 0.6
+    hook_dwell_s: float = 0.5
     max_speed_mps: float = 0.25
     lift_speed_mps: float = 0.08
     max_accel_mps2: float = 0.5
+    entry: str = "above"  # "above": legs dropped in from above; "side": slid in, then set down
 
     def __post_init__(self):
+        if self.entry not in ("above", "side"):
+            raise ValueError(f"rehang entry={self.entry!r} is not one of 'above', 'side'; set rehang.entry")
         if self.lift_m < 0.05:
             raise ValueError(f"rehang lift_m={self.lift_m} is below the 50 mm success lift; "
                              "set rehang.lift_m >= 0.05")
         for name in ("max_speed_mps", "lift_speed_mps", "max_accel_mps2"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"rehang.{name} must be positive, got {getattr(self, name)}")
+        for name in ("hook_dwell_s", "release_dwell_s"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"rehang.{name} must be >= 0, got {getattr(self, name)}")
 
 
 def trapezoid_duration(dist_m: float, v_max: float, a_max: float) -> float:
@@ -274,10 +289,15 @@ class RehangTrajectory:
         s = np.asarray(cfg.shackle_pos_m, dtype=np.float64).reshape(3)
         off = np.asarray(cfg.approach_offset_m, dtype=np.float64).reshape(3)
         lift = g + np.array([0.0, 0.0, cfg.lift_m])
+        up = np.array([0.0, 0.0, cfg.hook_clearance_m])
         z_transfer = max(cfg.transfer_z_m, lift[2])
         retreat = np.array([g[0], g[1], z_transfer])
-        transfer = np.array([s[0] + off[0], s[1] + off[1], z_transfer])
-        approach = s + off + np.array([0.0, 0.0, cfg.hook_clearance_m])
+        if cfg.entry == "side":  # across in front of the slots at entry height, in, then down
+            transfer = s + off + up
+            approach = s + up
+        else:
+            transfer = np.array([s[0] + off[0], s[1] + off[1], z_transfer])
+            approach = s + off + up
         hook = s.copy()
         release = s.copy()
         withdraw = s + off + np.array([0.0, 0.0, cfg.withdraw_up_m])
@@ -296,6 +316,8 @@ class RehangTrajectory:
             dist = float(np.linalg.norm(wp[POS] - prev))
             v = cfg.lift_speed_mps if i == 0 else cfg.max_speed_mps
             dur = trapezoid_duration(dist, v, cfg.max_accel_mps2)
+            if self.names[i] == "hook":
+                dur += cfg.hook_dwell_s
             if self.names[i] == "release":
                 dur = max(dur, cfg.release_dwell_s)
             segs.append((t0, dur, prev.copy(), wp, dist, v))

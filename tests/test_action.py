@@ -107,8 +107,42 @@ def test_rehang_waypoints_and_limits():
     # the jaws open only once the hook is reached
     opened = fine_t[np.argmax(traj.at(fine_t)[:, 3] == 0)]
     assert opened >= traj.waypoint_times_s[4] - 1e-9
+    # the arm holds the hook, jaws closed, for hook_dwell_s before they open
+    t_hook_reached = traj.waypoint_times_s[3] + trapezoid_duration(
+        float(np.linalg.norm(wp[4, POS] - wp[3, POS])), cfg.max_speed_mps, cfg.max_accel_mps2)
+    held = traj.at(np.linspace(t_hook_reached, traj.waypoint_times_s[4] - 1e-6, 20))
+    np.testing.assert_allclose(held[:, POS], np.tile(wp[4, POS], (20, 1)), atol=1e-9)
+    np.testing.assert_array_equal(held[:, JAWS], 1)
+    np.testing.assert_allclose(traj.waypoint_times_s[4] - t_hook_reached, cfg.hook_dwell_s)
     with pytest.raises(ValueError, match="below the 50 mm"):
         RehangConfig(lift_m=0.03)
+    with pytest.raises(ValueError, match=r"rehang entry='sideways'.*'above', 'side'"):
+        RehangConfig(entry="sideways")
+    with pytest.raises(ValueError, match=r"rehang.hook_dwell_s must be >= 0"):
+        RehangConfig(hook_dwell_s=-1)
+
+
+def test_side_entry_rehang_slides_in_above_the_plates_then_sets_down():
+    s, off, c = np.array([0.35, -0.45, 0.75]), np.array([0.12, 0.0, 0.0]), 0.01
+    cfg = RehangConfig(shackle_pos_m=tuple(s), transfer_z_m=0.9, approach_offset_m=tuple(off),
+                       hook_clearance_m=c, entry="side")
+    traj = RehangTrajectory([0.7, 0.1, 0.05], cfg)
+    wp = {n: traj.waypoints[i, POS] for i, n in enumerate(traj.names)}
+    up = np.array([0.0, 0.0, c])
+    np.testing.assert_allclose(wp["transfer"], s + off + up)  # in front of the mouth, entry height
+    np.testing.assert_allclose(wp["approach"], s + up)  # slid in, above the plates
+    np.testing.assert_allclose(wp["hook"], s)  # set down
+    # between transfer and approach the legs move horizontally only; then straight down
+    t = traj.waypoint_times_s
+    p = traj.at(np.linspace(t[2], t[3], 50))[:, POS]
+    np.testing.assert_allclose(p[:, 1:], np.tile((s + up)[1:], (50, 1)), atol=1e-12)
+    p = traj.at(np.linspace(t[3], t[4], 50))[:, POS]
+    np.testing.assert_allclose(p[:, :2], np.tile(s[:2], (50, 1)), atol=1e-12)
+    assert np.all(traj.at(np.linspace(t[2], t[4] - 1e-6, 50))[:, JAWS] == 1)
+    # the default (from above) is unchanged: approach over the offset, hook at s
+    above = RehangTrajectory([0.7, 0.1, 0.05], RehangConfig(shackle_pos_m=tuple(s), approach_offset_m=tuple(off),
+                                                           hook_clearance_m=c))
+    np.testing.assert_allclose(above.waypoints[3, POS], s + off + up)
 
 
 def test_trapezoid_duration_short_and_long():

@@ -102,6 +102,24 @@ def test_scripted_episode_succeeds():
     cell.close()
 
 
+@pytest.mark.parametrize("exemplar,seed", [("chi_2", 100033), ("heldout_2", 100030), ("chi_3", 100031)])
+def test_rehang_hangs_narrow_and_wide_birds(exemplar, seed):
+    """Narrow-hipped birds hang with their shanks sloping inwards, wide ones nearly straight: the
+    slots must catch both, and the hocks are set down on the plates, not dropped. The first two
+    seeds failed (not hung: the jaws opened with a shank caught on the slot mouth, and the hock fell
+    off) before the arm waited at the hook, the legs were set down, the slots moved inside the jaw
+    lines and the mouth lost its lip; the third fails when the slots move too far in."""
+    cell = make_sim_cell({"exemplar": exemplar, "cameras": []})
+    try:
+        r = HybridController(cell).run_episode(ScriptedExpert("expert", seed=seed), seed=seed)
+    finally:
+        cell.close()
+    assert r.success, (r.failure_reason, r.info.get("hang"))
+    for leg in ("left", "right"):
+        off = r.info["hang"][f"{leg}_hock_from_slot_m"]
+        assert abs(off[1]) < 0.01 and 0.0 < off[2] < 0.02, (leg, off)  # resting over its slot
+
+
 def test_slip_scenario_fails():
     cell = make_sim_cell({"exemplar": "chi_1", "cameras": []})
     r = HybridController(cell).run_episode(ScriptedExpert("expert", seed=0), seed=0,

@@ -40,7 +40,7 @@ from ..base import FAILURE_REASONS, RGB_KEYS
 from .carcass import CarcassEpisode, CarcassSpec, LEG_SIDES, leg_geometry, load_exemplar, sample_episode
 from .dual_jaw_gripper import EYE_IN_HAND_CAMERA, JAW_SIDES
 from .mjcf import quat_to_mat_wxyz, yaw_quat_wxyz
-from .task_env import (SHACKLE_PLATE_DROP_M, TABLE_TOP_Z_M, CellGeometry, ChicGraspEnv)
+from .task_env import (SHACKLE_ENTRY_CLEARANCE_M, SHACKLE_PLATE_DROP_M, TABLE_TOP_Z_M, CellGeometry, ChicGraspEnv)
 
 CAMERA_KEYS = {"eye_in_hand_rgb": "gripper0_right_" + EYE_IN_HAND_CAMERA,
                "left_rgb": "left_cam", "right_rgb": "right_cam"}
@@ -103,9 +103,13 @@ class SimCellConfig:
 
     def rehang_config(self) -> RehangConfig:
         """The 7-waypoint rehang for this cell's shackle: slots open towards the table (+x), so the
-        legs go in horizontally along -x at hook height."""
-        return RehangConfig(shackle_pos_m=tuple(self.shackle_pos_m), transfer_z_m=float(self.shackle_pos_m[2]),
-                            approach_offset_m=(0.12 * self.shackle_mouth_dir_x, 0.0, 0.0), hook_clearance_m=0.0,
+        legs go in horizontally along -x, the hocks clear of the slot plates, and are then set down
+        on them before the jaws open (dropped from the entry height, a narrow bird's hock could
+        bounce off a plate edge and fall through)."""
+        entry_z = float(self.shackle_pos_m[2]) + SHACKLE_ENTRY_CLEARANCE_M
+        return RehangConfig(shackle_pos_m=tuple(self.shackle_pos_m), transfer_z_m=entry_z, entry="side",
+                            approach_offset_m=(0.12 * self.shackle_mouth_dir_x, 0.0, 0.0),
+                            hook_clearance_m=SHACKLE_ENTRY_CLEARANCE_M,
                             lift_m=0.12, withdraw_up_m=0.08, max_speed_mps=0.25, max_accel_mps2=0.3,
                             release_dwell_s=1.5)
 

@@ -29,7 +29,9 @@ ROBOT_NAME = "ChicGraspUR10e"
 GRIPPER_NAME = "DualJawPneumaticGripper"
 SIDE_CAMERAS = ("left_cam", "right_cam")
 SHACKLE_SLOT_HALF_WIDTH_M = 0.012  # between the shank (9 mm) and the hock (14 mm) radius
-SHACKLE_PLATE_DROP_M = 0.035  # slot plate below the TCP hook position
+SHACKLE_PLATE_DROP_M = 0.030  # slot plate below the TCP hook position (legs set down in the slots)
+SHACKLE_SLOT_INSET_M = 0.002  # slot centres inside the jaw spacing (see _shackle_xml)
+SHACKLE_ENTRY_CLEARANCE_M = 0.005  # the legs slide into the slots this much higher, then are set down
 
 
 @dataclass
@@ -82,16 +84,25 @@ def _shackle_xml(geom: CellGeometry) -> str:
     plate_z = s[2] - SHACKLE_PLATE_DROP_M
     w = SHACKLE_SLOT_HALF_WIDTH_M
     prongs = []
-    for side, y_world in (("left", JAW_SPACING_M / 2), ("right", -JAW_SPACING_M / 2)):
+    # a bird hanging from the jaws has its shanks sloping in towards its hips: at plate height they
+    # run 0.5-4 mm inside the jaw lines (measured over chi_2 and chi_3), with 2.5-3.5 mm of clearance
+    # in the slot; slots on the jaw lines caught narrow birds' shanks on their inner prongs, 4.5 mm
+    # inside caught wide birds' on the outer ones (scripted expert, 30 episodes per bird)
+    half = JAW_SPACING_M / 2 - SHACKLE_SLOT_INSET_M
+    for side, y_world in (("left", half), ("right", -half)):
         y0 = y_world * np.cos(yaw)  # frame y is world -y when the shackle is turned round
         for k, sgn in enumerate((1.0, -1.0)):
             yc = y0 + sgn * (w + 0.008)
             prongs.append(f'<geom name="shackle_{side}_prong{k}" type="box" size="0.035 0.008 0.004" '
                           f'pos="{fmt([-0.01, yc, 0])}" rgba="0.75 0.75 0.8 1" group="1" friction="0.6 0.005 0.0001"/>')
-            # flared mouth guides a swinging leg into the slot
-            ang = -sgn * np.deg2rad(35)  # the mouth end splays outwards: a funnel into the slot
-            prongs.append(f'<geom name="shackle_{side}_flare{k}" type="box" size="0.02 0.004 0.004" '
-                          f'pos="{fmt([-0.06, yc + sgn * 0.006, 0])}" quat="{fmt([np.cos(ang / 2), 0, 0, np.sin(ang / 2)])}" '
+            # flared mouth guides a swinging leg into the slot: a plate splayed outwards whose inner
+            # face starts exactly on the prong's inner edge (no lip narrowing the mouth)
+            a, half_len, half_t = np.deg2rad(35), 0.02, 0.004
+            ang = -sgn * a
+            fx = -0.045 - half_len * np.cos(a) + half_t * np.sin(a)
+            fy = y0 + sgn * (w + half_len * np.sin(a) + half_t * np.cos(a))
+            prongs.append(f'<geom name="shackle_{side}_flare{k}" type="box" size="{fmt([half_len, half_t, 0.004])}" '
+                          f'pos="{fmt([fx, fy, 0])}" quat="{fmt([np.cos(ang / 2), 0, 0, np.sin(ang / 2)])}" '
                           f'rgba="0.75 0.75 0.8 1" group="1"/>')
         prongs.append(f'<geom name="shackle_{side}_back" type="box" size="0.006 {fmt(w + 0.016)} 0.004" '
                       f'pos="{fmt([0.031, y0, 0])}" rgba="0.75 0.75 0.8 1" group="1"/>')
