@@ -120,6 +120,28 @@ def test_rehang_hangs_narrow_and_wide_birds(exemplar, seed):
         assert abs(off[1]) < 0.01 and 0.0 < off[2] < 0.02, (leg, off)  # resting over its slot
 
 
+def test_shackle_mouth_is_no_narrower_than_its_slot():
+    """The flared mouth funnels a shank into the slot; no part of it may reach into the channel
+    (a 0.8 mm lip there caught shanks that the slot itself would have let in)."""
+    from diffusion_policy.env.sim.task_env import SHACKLE_SLOT_HALF_WIDTH_M as w
+
+    cell = make_sim_cell({"exemplar": "chi_1", "cameras": []})
+    try:
+        m, d = cell.model, cell.data
+        mujoco.mj_forward(m, d)
+        for side in ("left", "right"):
+            slot = d.site_xpos[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, f"shackle_{side}_slot")]
+            gaps = []
+            for part in ("prong0", "prong1", "flare0", "flare1"):
+                g = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, f"shackle_{side}_{part}")
+                R, h = d.geom_xmat[g].reshape(3, 3), m.geom_size[g]
+                corners = [d.geom_xpos[g] + R @ (np.array([i, j, 0]) * h) for i in (-1, 1) for j in (-1, 1)]
+                gaps.append(min(abs(c[1] - slot[1]) for c in corners))
+            np.testing.assert_allclose(min(gaps), w, atol=1e-6)  # the prong edges set the width
+    finally:
+        cell.close()
+
+
 def test_slip_scenario_fails():
     cell = make_sim_cell({"exemplar": "chi_1", "cameras": []})
     r = HybridController(cell).run_episode(ScriptedExpert("expert", seed=0), seed=0,
