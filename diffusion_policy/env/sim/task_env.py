@@ -89,19 +89,21 @@ def _shackle_xml(geom: CellGeometry) -> str:
     # in the slot; slots on the jaw lines caught narrow birds' shanks on their inner prongs, 4.5 mm
     # inside caught wide birds' on the outer ones (scripted expert, 30 episodes per bird)
     half = JAW_SPACING_M / 2 - SHACKLE_SLOT_INSET_M
+    prong_x, prong_half_len = -0.01, 0.035  # the mouth end is at prong_x - prong_half_len
+    flare_ang, flare_half_len, flare_half_t = np.deg2rad(35), 0.02, 0.004
     for side, y_world in (("left", half), ("right", -half)):
         y0 = y_world * np.cos(yaw)  # frame y is world -y when the shackle is turned round
         for k, sgn in enumerate((1.0, -1.0)):
             yc = y0 + sgn * (w + 0.008)
-            prongs.append(f'<geom name="shackle_{side}_prong{k}" type="box" size="0.035 0.008 0.004" '
-                          f'pos="{fmt([-0.01, yc, 0])}" rgba="0.75 0.75 0.8 1" group="1" friction="0.6 0.005 0.0001"/>')
+            prongs.append(f'<geom name="shackle_{side}_prong{k}" type="box" size="{fmt([prong_half_len, 0.008, 0.004])}" '
+                          f'pos="{fmt([prong_x, yc, 0])}" rgba="0.75 0.75 0.8 1" group="1" friction="0.6 0.005 0.0001"/>')
             # flared mouth guides a swinging leg into the slot: a plate splayed outwards whose inner
             # face starts exactly on the prong's inner edge (no lip narrowing the mouth)
-            a, half_len, half_t = np.deg2rad(35), 0.02, 0.004
+            a, L, t = flare_ang, flare_half_len, flare_half_t
             ang = -sgn * a
-            fx = -0.045 - half_len * np.cos(a) + half_t * np.sin(a)
-            fy = y0 + sgn * (w + half_len * np.sin(a) + half_t * np.cos(a))
-            prongs.append(f'<geom name="shackle_{side}_flare{k}" type="box" size="{fmt([half_len, half_t, 0.004])}" '
+            fx = prong_x - prong_half_len - L * np.cos(a) + t * np.sin(a)
+            fy = y0 + sgn * (w + L * np.sin(a) + t * np.cos(a))
+            prongs.append(f'<geom name="shackle_{side}_flare{k}" type="box" size="{fmt([L, t, 0.004])}" '
                           f'pos="{fmt([fx, fy, 0])}" quat="{fmt([np.cos(ang / 2), 0, 0, np.sin(ang / 2)])}" '
                           f'rgba="0.75 0.75 0.8 1" group="1"/>')
         prongs.append(f'<geom name="shackle_{side}_back" type="box" size="0.006 {fmt(w + 0.016)} 0.004" '
