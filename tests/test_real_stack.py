@@ -528,7 +528,7 @@ def test_demo_real_episodes_load_in_the_training_dataset(demo_store):
 
 
 @pytest.mark.parametrize("how", ["sigterm", "ctrl_c"])
-def test_sigterm_or_ctrl_c_stops_every_process_and_keeps_saved_episodes(tmp_path, how):
+def test_sigterm_or_ctrl_c_stops_every_process_and_keeps_saved_episodes(tmp_path, how, reap_process_group):
     """SIGTERM to the script, or Ctrl-C as a terminal sends it (SIGINT to the process group)."""
     from diffusion_policy.common.replay_buffer import ReplayBuffer
 
@@ -537,26 +537,22 @@ def test_sigterm_or_ctrl_c_stops_every_process_and_keeps_saved_episodes(tmp_path
     proc = subprocess.Popen(_demo_cmd(tmp_path, keys, store), cwd=REPO, env=ENV,
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
                             start_new_session=True)
-    try:
-        lines = []
-        for line in proc.stderr:
-            lines.append(line)
-            if "episode 1: recording" in line:
-                break
-        time.sleep(1.0)
-        children = _children_of(proc.pid)
-        assert proc.poll() is None, "demo_real exited early:\n" + "".join(lines)
-        # controller, camera, sim hardware, fake board (+ resource tracker)
-        assert len(children) >= 3, "".join(lines)
-        if how == "sigterm":
-            proc.send_signal(signal.SIGTERM)
-        else:
-            os.killpg(proc.pid, signal.SIGINT)
-        _, rest = proc.communicate(timeout=60)
-    finally:
-        if proc.poll() is None:  # the whole session: the device processes too
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait(30)
+    reap_process_group(proc)  # on failure the whole session goes: the device processes too
+    lines = []
+    for line in proc.stderr:
+        lines.append(line)
+        if "episode 1: recording" in line:
+            break
+    time.sleep(1.0)
+    children = _children_of(proc.pid)
+    assert proc.poll() is None, "demo_real exited early:\n" + "".join(lines)
+    # controller, camera, sim hardware, fake board (+ resource tracker)
+    assert len(children) >= 3, "".join(lines)
+    if how == "sigterm":
+        proc.send_signal(signal.SIGTERM)
+    else:
+        os.killpg(proc.pid, signal.SIGINT)
+    _, rest = proc.communicate(timeout=60)
     assert proc.returncode == 0, "".join(lines) + rest
     assert "interrupted" in rest
     assert _wait_for(lambda: not any(_alive(c) for c in children), 10.0), "orphaned processes"

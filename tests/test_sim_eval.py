@@ -536,16 +536,7 @@ def test_override_may_name_a_policy_argument_the_checkpoint_predates():
         check_policy_overrides("old.ckpt", {"_target_": "no.such.Policy", "horizon": 16}, {"clip_sample_range": 1})
 
 
-def _kill_group_if_alive(proc):
-    """A failed interrupt test must not leave its script (and its workers) running."""
-    import signal
-
-    if proc.poll() is None:
-        os.killpg(proc.pid, signal.SIGKILL)
-        proc.wait(30)
-
-
-def test_eval_sim_ctrl_c_keeps_finished_episodes(tmp_path):
+def test_eval_sim_ctrl_c_keeps_finished_episodes(tmp_path, reap_process_group):
     import signal
     import time
 
@@ -556,16 +547,14 @@ def test_eval_sim_ctrl_c_keeps_finished_episodes(tmp_path):
          "chi_1", "--workers", "1", "--cell-factory", FAKE_FACTORY, "-o", str(out_dir),
          "--no-progress"], cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
         text=True, start_new_session=True)
+    reap_process_group(proc)
     log = out_dir / "episodes.jsonl"
-    try:
-        deadline = time.monotonic() + 120
-        while time.monotonic() < deadline and (not log.exists() or log.stat().st_size == 0):
-            time.sleep(0.2)
-        assert log.exists(), "no episode was logged"
-        os.killpg(proc.pid, signal.SIGINT)  # what Ctrl-C in a terminal does
-        stdout, stderr = proc.communicate(timeout=120)
-    finally:
-        _kill_group_if_alive(proc)
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and (not log.exists() or log.stat().st_size == 0):
+        time.sleep(0.2)
+    assert log.exists(), "no episode was logged"
+    os.killpg(proc.pid, signal.SIGINT)  # what Ctrl-C in a terminal does
+    stdout, stderr = proc.communicate(timeout=120)
     assert proc.returncode == 130, stderr[-2000:]
     logged = eval_report.read_jsonl(log)
     res = json.loads((out_dir / "results.json").read_text())
@@ -574,7 +563,7 @@ def test_eval_sim_ctrl_c_keeps_finished_episodes(tmp_path):
     assert "interrupted" in stdout and "Table I" in stdout
 
 
-def test_generate_sim_demos_ctrl_c_keeps_written_demos(tmp_path):
+def test_generate_sim_demos_ctrl_c_keeps_written_demos(tmp_path, reap_process_group):
     import signal
     import time
 
@@ -586,19 +575,17 @@ def test_generate_sim_demos_ctrl_c_keeps_written_demos(tmp_path):
          "--image-size", "16", "--cell-factory", FAKE_FACTORY, "-o", str(store),
          "--no-progress"], cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
         text=True, start_new_session=True)
-    try:
-        deadline, n = time.monotonic() + 120, 0
-        while time.monotonic() < deadline and n < 2:
-            time.sleep(0.3)
-            try:
-                n = ReplayBuffer.create_from_path(store, mode="r").n_episodes
-            except Exception:  # noqa: BLE001 - not created yet
-                n = 0
-        assert n >= 2, "no demo was written"
-        os.killpg(proc.pid, signal.SIGINT)
-        stdout, stderr = proc.communicate(timeout=120)
-    finally:
-        _kill_group_if_alive(proc)
+    reap_process_group(proc)
+    deadline, n = time.monotonic() + 120, 0
+    while time.monotonic() < deadline and n < 2:
+        time.sleep(0.3)
+        try:
+            n = ReplayBuffer.create_from_path(store, mode="r").n_episodes
+        except Exception:  # noqa: BLE001 - not created yet
+            n = 0
+    assert n >= 2, "no demo was written"
+    os.killpg(proc.pid, signal.SIGINT)
+    stdout, stderr = proc.communicate(timeout=120)
     assert proc.returncode == 130, stderr[-2000:]
     assert "interrupted: wrote" in stdout
     rb = ReplayBuffer.create_from_path(store, mode="r")

@@ -40,7 +40,7 @@ from ..base import FAILURE_REASONS, RGB_KEYS
 from .carcass import CarcassEpisode, CarcassSpec, LEG_SIDES, leg_geometry, load_exemplar, sample_episode
 from .dual_jaw_gripper import EYE_IN_HAND_CAMERA, JAW_SIDES
 from .mjcf import quat_to_mat_wxyz, yaw_quat_wxyz
-from .task_env import (SHACKLE_ENTRY_CLEARANCE_M, SHACKLE_PLATE_DROP_M, TABLE_TOP_Z_M, CellGeometry, ChicGraspEnv)
+from .task_env import SHACKLE_ENTRY_CLEARANCE_M, TABLE_TOP_Z_M, CellGeometry, ChicGraspEnv
 
 CAMERA_KEYS = {"eye_in_hand_rgb": "gripper0_right_" + EYE_IN_HAND_CAMERA,
                "left_rgb": "left_cam", "right_rgb": "right_cam"}

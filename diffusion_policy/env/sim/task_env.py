@@ -90,7 +90,7 @@ def _shackle_xml(geom: CellGeometry) -> str:
     # inside caught wide birds' on the outer ones (scripted expert, 30 episodes per bird)
     half = JAW_SPACING_M / 2 - SHACKLE_SLOT_INSET_M
     prong_x, prong_half_len = -0.01, 0.035  # the mouth end is at prong_x - prong_half_len
-    flare_ang, flare_half_len, flare_half_t = np.deg2rad(35), 0.02, 0.004
+    a, L, t = np.deg2rad(35), 0.02, 0.004  # flare angle to the slot, half length, half thickness
     for side, y_world in (("left", half), ("right", -half)):
         y0 = y_world * np.cos(yaw)  # frame y is world -y when the shackle is turned round
         for k, sgn in enumerate((1.0, -1.0)):
@@ -99,7 +99,6 @@ def _shackle_xml(geom: CellGeometry) -> str:
                           f'pos="{fmt([prong_x, yc, 0])}" rgba="0.75 0.75 0.8 1" group="1" friction="0.6 0.005 0.0001"/>')
             # flared mouth guides a swinging leg into the slot: a plate splayed outwards whose inner
             # face starts exactly on the prong's inner edge (no lip narrowing the mouth)
-            a, L, t = flare_ang, flare_half_len, flare_half_t
             ang = -sgn * a
             fx = prong_x - prong_half_len - L * np.cos(a) + t * np.sin(a)
             fy = y0 + sgn * (w + L * np.sin(a) + t * np.cos(a))
