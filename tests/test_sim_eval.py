@@ -536,6 +536,35 @@ def test_override_may_name_a_policy_argument_the_checkpoint_predates():
         check_policy_overrides("old.ckpt", {"_target_": "no.such.Policy", "horizon": 16}, {"clip_sample_range": 1})
 
 
+def test_ctrl_c_is_held_until_the_episode_is_reported_and_logged():
+    """Ctrl-C during the report-and-log block lands right after it, never inside, also when
+    another thread (numpy's BLAS workers, say) is the one the kernel hands the signal to."""
+    import signal
+    import threading
+    import time
+
+    from diffusion_policy.env_runner.sim_runner import _sigint_deferred
+
+    before = signal.getsignal(signal.SIGINT)
+    stop = threading.Event()
+    bystander = threading.Thread(target=stop.wait)  # does not block SIGINT
+    bystander.start()
+    steps = []
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            with _sigint_deferred():
+                steps.append("reported")
+                os.kill(os.getpid(), signal.SIGINT)
+                for _ in range(50):  # ample time for the signal to arrive
+                    time.sleep(0.002)
+                steps.append("logged")
+        assert steps == ["reported", "logged"]
+        assert signal.getsignal(signal.SIGINT) is before
+    finally:
+        stop.set()
+        bystander.join()
+
+
 def test_eval_sim_ctrl_c_keeps_finished_episodes(tmp_path, reap_process_group):
     import signal
     import time

@@ -27,19 +27,29 @@ from diffusion_policy.common.preload import preload_torch_extensions
 
 @contextlib.contextmanager
 def _sigint_deferred():
-    """Hold Ctrl-C (SIGINT) until the block is done; it is delivered right after."""
+    """Hold Ctrl-C (SIGINT) until the block is done; it is delivered right after.
+
+    The handler is swapped, not the signal masked: a process-directed SIGINT (Ctrl-C goes to the
+    whole process group) is delivered to any thread that does not block it, and numpy's BLAS
+    threads do not, so a mask on the main thread alone still let KeyboardInterrupt land mid-block.
+    """
     import signal
     import threading
 
-    if threading.current_thread() is not threading.main_thread() or \
-            not hasattr(signal, "pthread_sigmask"):
+    if threading.current_thread() is not threading.main_thread():
         yield
         return
-    signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    pending = []
+    previous = signal.signal(signal.SIGINT, lambda signum, frame: pending.append(signum))
     try:
         yield
     finally:
-        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
+        signal.signal(signal.SIGINT, previous)
+        if pending:
+            if callable(previous):
+                previous(signal.SIGINT, None)
+            elif previous != signal.SIG_IGN:
+                raise KeyboardInterrupt
 
 
 DEFAULT_EXEMPLARS = ("chi_1", "chi_2", "chi_3")
