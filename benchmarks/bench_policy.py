@@ -8,21 +8,29 @@ and ratios; never asserts on wall-clock time.
   python benchmarks/bench_policy.py --setting reference  # diffusion_policy's real-robot setting
   python benchmarks/bench_policy.py --policies diffusion_unet --ddim-steps 8 16 --no-train
 
-Diffusion U-Net variants: eager (diffusion_policy's per-step path), film (FiLM precomputed, torch
-convolutions), optimized (the default: FiLM precomputed + oneDNN-prepacked float32 convolutions
-on a CPU), optimized_fp16 / optimized_bf16 (opt-in inference_dtype float16 / bfloat16: half the
-weight bytes, rounded weights and activations; their action differences are printed).
+Diffusion U-Net variants: eager (diffusion_policy's per-step path, inference=plain), film (FiLM
+precomputed, torch convolutions), optimized (the default: FiLM precomputed + inference=auto, i.e.
+oneDNN-prepacked float32 convolutions on a CPU), optimized_fp16 / optimized_bf16 (opt-in
+inference=float16 / bfloat16: half the weight bytes, rounded weights and activations; their action
+differences are printed). Each variant is its own copy of the same weights, prepared once with
+``diffusion_policy.accel.prepare_inference``, as ``load_policy`` does.
 
 Training variants (one AdamW + EMA step at batch 32): eager (PyTorch's own convolution gradients,
 single-tensor AdamW, per-parameter EMA: diffusion_policy's step), fused (fused AdamW + foreach EMA),
-optimized (the default: fused + GEMM convolution gradients where oneDNN's are slow, equal up to
-float32 summation order; their gradient difference is printed), optimized_bf16 (opt-in bfloat16
-autocast of the image encoder, channels-last).
+optimized (the default: fused + GEMM convolution gradients where oneDNN's are slow, applied by
+``accel.prepare_training`` as the workspace does on a CPU; equal up to float32 summation order,
+their gradient difference is printed), optimized_bf16 (opt-in bfloat16 autocast of the image
+encoder, channels-last).
+
+Half-width variants run only where the CPU has native kernels for them (AVX-512 BF16 / AMX for
+bfloat16, AVX512-FP16 / AVX-NE-CONVERT for float16); elsewhere the script says it skips them.
+The first line printed names the CPU: quote it with every figure.
 """
 from __future__ import annotations
 
 import argparse
 import copy
+import logging
 import json
 import os
 import statistics
@@ -36,9 +44,8 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from diffusion_policy.accel import isa, prepare_inference, prepare_training  # noqa: E402
 from diffusion_policy.common.normalizer import LinearNormalizer, SingleFieldLinearNormalizer  # noqa: E402
-from diffusion_policy.model.common.packed_conv import onednn_available  # noqa: E402
-from diffusion_policy.model.conv_weight_grad import use_native_weight_grad  # noqa: E402
 from diffusion_policy.model.diffusion.ema import EMAModel  # noqa: E402
 from diffusion_policy.policy.diffusion_unet import DiffusionUnetPolicy  # noqa: E402
 from diffusion_policy.policy.ibc_dfo import IbcDfoPolicy  # noqa: E402
@@ -150,15 +157,34 @@ def build(spec, batch, device, **overrides):
 
 
 # ------------------------------------------------------------------------------ latency
+def skipped(what: str, why: str) -> None:
+    print(f"skipping {what}: {why}", flush=True)
+
+
 def diffusion_variants(device, bf16: bool) -> dict:
-    """name -> DiffusionUnetPolicy inference attributes; 'eager' is the baseline."""
-    variants = {"eager": dict(fast_inference=False),
-                "film": dict(fast_inference=True, inference_backend="torch", inference_dtype="float32"),
-                "optimized": dict(fast_inference=True, inference_backend="auto", inference_dtype="float32")}
-    if torch.device(device).type == "cpu" and onednn_available() and bf16:
+    """name -> (fast_inference, inference mode) of DiffusionUnetPolicy; 'eager' is the baseline."""
+    variants = {"eager": (False, "plain"), "film": (True, "plain"), "optimized": (True, "auto")}
+    if torch.device(device).type == "cpu" and bf16:
         for name, dtype in (("optimized_fp16", "float16"), ("optimized_bf16", "bfloat16")):
-            variants[name] = dict(fast_inference=True, inference_backend="onednn", inference_dtype=dtype)
+            ok, why = isa.onednn_supports(dtype)
+            if ok:
+                variants[name] = (True, dtype)
+            else:
+                skipped(f"{name} (inference={dtype})", why)
     return variants
+
+
+def prepared_copies(policy, variants: dict) -> dict:
+    """One copy of ``policy`` per variant, prepared once (as load_policy would)."""
+    out = {}
+    for name, (fast, mode) in variants.items():
+        p = copy.deepcopy(policy)
+        p.fast_inference = fast
+        runs = prepare_inference(p, mode)
+        out[name] = p
+        if name != "eager":
+            print(f"  {name}: fast_inference={fast}, inference={mode} -> runs {runs}", flush=True)
+    return out
 
 
 def weight_read_floor(policy, device, repeats: int = 5) -> dict:
@@ -186,22 +212,19 @@ def weight_read_floor(policy, device, repeats: int = 5) -> dict:
 
 def bench_diffusion_latency(policy, obs, args, device, out_rows):
     variants = diffusion_variants(device, args.bf16)
+    copies = prepared_copies(policy, variants)
     floor = weight_read_floor(policy, device)
 
-    def call(settings):
-        def run():
-            for k, v in settings.items():
-                setattr(policy, k, v)
-            return policy.predict_action(obs)
-        return run
+    def call(p):
+        return lambda: p.predict_action(obs)
 
     for steps in args.ddim_steps:
-        policy.num_inference_steps = steps
         preds = {}
-        for vname, settings in variants.items():  # same noise for every variant
+        for vname, p in copies.items():  # same noise for every variant
+            p.num_inference_steps = steps
             torch.manual_seed(123)
-            preds[vname] = call(settings)()["action_pred"]
-        r = interleaved({v: call(s) for v, s in variants.items()}, args.repeats, device)
+            preds[vname] = call(p)()["action_pred"]
+        r = interleaved({v: call(p) for v, p in copies.items()}, args.repeats, device)
         row = dict(kind="latency", policy="diffusion_unet", device=str(device), ddim_steps=steps,
                    load1=os.getloadavg()[0], **flat(r), **floor)
         if "read_gbps" in floor:  # float32 weights; half-width ones need half of it
@@ -228,30 +251,35 @@ def bench_latency(name, spec, args, device, out_rows):
         bench_diffusion_latency(policy, obs, args, device, out_rows)
         return
 
-    def call(flag):
+    copies = prepared_copies(policy, {"eager": (False, "plain"), "optimized": (True, "auto")})
+
+    def call(variant):
+        p = copies[variant]
+
         def run():
-            policy.fast_inference = flag
-            policy.reset()
-            return policy.predict_action(obs)
+            p.reset()
+            return p.predict_action(obs)
         return run
 
-    def same_output(flag_a, flag_b):
+    def same_output(a, b):
         outs = []
-        for flag in (flag_a, flag_b):
+        for variant in (a, b):
             torch.manual_seed(123)
-            outs.append(call(flag)()["action_pred"])
+            outs.append(call(variant)()["action_pred"])
         return float((outs[0] - outs[1]).abs().max())
 
     if name == "ibc_dfo":
-        diff = same_output(False, True)
-        r = interleaved({"eager": call(False), "optimized": call(True)}, args.repeats, device)
+        diff = same_output("eager", "optimized")
+        r = interleaved({"eager": call("eager"), "optimized": call("optimized")}, args.repeats, device)
         out_rows.append(dict(kind="latency", policy=name, device=str(device), dfo=f"{policy.dfo.n_samples}x"
                              f"{policy.dfo.n_iter}", **flat(r),
                              speedup=r["eager"]["p50_ms"] / r["optimized"]["p50_ms"], max_abs_diff=diff))
         report(out_rows[-1])
     else:  # LSTM-GMM: one frame per call, state carried; no separate plain path
+        p = copies["optimized"]
+
         def step():
-            return policy.predict_action({k: v[:, -1:] for k, v in obs.items()})
+            return p.predict_action({k: v[:, -1:] for k, v in obs.items()})
         r = interleaved({"optimized": step}, args.repeats, device)
         out_rows.append(dict(kind="latency", policy=name, device=str(device), **flat(r)))
         report(out_rows[-1])
@@ -301,8 +329,13 @@ def bench_training(name, spec, args, device, out_rows):
                 "fused": dict(policy={}, fused=fused, ema="foreach", convs="native"),
                 "optimized": dict(policy={}, fused=fused, ema="foreach", convs="gemm")}
     if args.bf16:
-        variants["optimized_bf16"] = dict(policy=dict(encoder_autocast="bfloat16", channels_last=True),
-                                          fused=fused, ema="foreach", convs="gemm")
+        native_bf16, why = (isa.cpu_autocast_supported("bfloat16") if torch.device(device).type == "cpu"
+                            else (True, ""))
+        if native_bf16:
+            variants["optimized_bf16"] = dict(policy=dict(encoder_autocast="bfloat16", channels_last=True),
+                                              fused=fused, ema="foreach", convs="gemm")
+        else:
+            skipped("optimized_bf16 training (bfloat16 encoder autocast)", why)
     torch.manual_seed(0)
     base = build(spec, batch, device)
     states = {}
@@ -310,8 +343,8 @@ def bench_training(name, spec, args, device, out_rows):
         policy = base if vname == "eager" else build(spec, batch, device, **v["policy"])
         if policy is not base:
             policy.load_state_dict(base.state_dict())
-        if v["convs"] == "native":
-            use_native_weight_grad(policy)
+        # what the workspace does: GEMM convolution gradients on a CPU (auto), or PyTorch's own
+        prepare_training(policy, device, "auto" if v["convs"] == "gemm" else False)
         policy.train()
         opt = torch.optim.AdamW(policy.parameters(), lr=1e-4, weight_decay=1e-6, fused=v["fused"] or None)
         ema = EMAModel(policy)
@@ -424,7 +457,9 @@ def main(argv=None) -> int:
     for d in devices:
         if d.startswith("cuda") and not torch.cuda.is_available():
             ap.error(f"--devices {d}: CUDA is not available on this machine")
+    logging.basicConfig(level=logging.WARNING, format="%(name)s: %(message)s")
     specs = policy_specs(args.setting, args.small)
+    print(f"CPU: {isa.cpu_summary()}", flush=True)
     print(f"setting={args.setting} cameras={SETTINGS[args.setting]['cameras']} threads={torch.get_num_threads()} "
           f"devices={devices} torch={torch.__version__} load(1/5/15 min)={os.getloadavg()}", flush=True)
     rows: list[dict] = []

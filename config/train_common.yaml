@@ -51,6 +51,7 @@ training:
   stop_at_epoch: null       # leave after this epoch with a checkpoint (time-limited jobs)
   progress: true            # tqdm bars
   mixed_precision: "no"     # no | bf16 | fp16: autocast on CUDA through accelerate (refused on CPU)
+  gemm_conv_grad: auto      # auto | true | false: GEMM convolution weight gradients (CPU only; same math)
   ddp_timeout_s: 1800       # multi-process runs: how long ranks wait on rank 0 (validation, rollouts)
   ddp_find_unused_parameters: false  # true if a policy has parameters its loss does not use
 

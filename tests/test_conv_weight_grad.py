@@ -9,7 +9,7 @@ import pytest
 import torch
 import torch.nn as nn
 
-from diffusion_policy.model.conv_weight_grad import (GemmGradConv1d, GemmGradConv2d,
+from diffusion_policy.accel.gemm_grad import (GemmGradConv1d, GemmGradConv2d,
                                                      use_gemm_weight_grad, use_native_weight_grad)
 from diffusion_policy.model.diffusion.conditional_unet1d import ConditionalUnet1D
 from diffusion_policy.model.vision.resnet import resnet18_trunk
@@ -150,12 +150,38 @@ def test_autocast_runs_the_native_kernels():
     assert conv.weight.grad.dtype == torch.float32
 
 
-def test_policy_models_train_with_gemm_gradients_by_default():
+def test_models_are_plain_and_the_workspace_step_converts_them_on_a_cpu_only():
+    from diffusion_policy.accel import prepare_training
     from diffusion_policy.model.vision.obs_encoder import ObsEncoder
 
     meta = {"obs": {"cam": {"shape": [3, 32, 32], "type": "rgb"}, "q": {"shape": [2], "type": "low_dim"}},
             "action": {"shape": [5]}}
-    for model in (ConditionalUnet1D(5, 8, 8, (16, 32), 5, 8), ObsEncoder(meta, crop_shape=(28, 28))):
+    for make in (lambda: ConditionalUnet1D(5, 8, 8, (16, 32), 5, 8), lambda: ObsEncoder(meta, crop_shape=(28, 28))):
+        model = make()
         kinds = {type(m) for m in model.modules()}
-        assert kinds & {GemmGradConv1d, GemmGradConv2d}
-        assert nn.Conv1d not in kinds and nn.Conv2d not in kinds
+        assert not kinds & {GemmGradConv1d, GemmGradConv2d}  # the class itself is plain torch
+        assert prepare_training(model, "cpu") == {"gemm_conv_grad": True}
+        kinds = {type(m) for m in model.modules()}
+        assert kinds & {GemmGradConv1d, GemmGradConv2d} and not kinds & {nn.Conv1d, nn.Conv2d}
+        assert prepare_training(model, "cpu", gemm_conv_grad=False) == {}  # and back
+        assert not {type(m) for m in model.modules()} & {GemmGradConv1d, GemmGradConv2d}
+        other = make()
+        assert prepare_training(other, "cuda") == {}  # auto: a CPU speed-up only
+        assert not {type(m) for m in other.modules()} & {GemmGradConv1d, GemmGradConv2d}
+    with pytest.raises(ValueError, match="gemm_conv_grad"):
+        prepare_training(make(), "cuda", gemm_conv_grad=True)
+    with pytest.raises(ValueError, match="gemm_conv_grad"):
+        prepare_training(make(), "cpu", gemm_conv_grad="yes")
+
+
+def test_no_model_or_policy_module_imports_a_speed_up_module():
+    import subprocess
+    import sys
+
+    code = ("import sys, importlib, pkgutil, diffusion_policy.model as m, diffusion_policy.policy as p\n"
+            "for pkg in (m, p):\n"
+            "    for info in pkgutil.walk_packages(pkg.__path__, pkg.__name__ + '.'):\n"
+            "        importlib.import_module(info.name)\n"
+            "print(sorted(k for k in sys.modules if k.startswith('diffusion_policy.accel')))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[]", out

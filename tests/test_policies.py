@@ -12,7 +12,8 @@ from hydra.utils import instantiate
 from omegaconf import OmegaConf
 
 from diffusion_policy.common.normalizer import LinearNormalizer, SingleFieldLinearNormalizer
-from diffusion_policy.model.common.packed_conv import PackedConv, PackedConvs
+from diffusion_policy.accel import INFERENCE_MODES, isa, prepare_inference, resolve_inference_mode
+from diffusion_policy.accel.packed_conv import PackedConv, clear_packed, num_packed, pack_convs, unpack_convs
 from diffusion_policy.model.diffusion.ema import EMAModel
 from diffusion_policy.model.vision.obs_encoder import ObsEncoder, ShapeMetaError, crop_images
 from diffusion_policy.policy.base import Policy
@@ -353,6 +354,12 @@ def test_channels_last_and_bf16_encoder_options_keep_the_policy_usable():
         tiny_diffusion(IMAGE_META, encoder_autocast="int8")
 
 
+HALF_DTYPES = [pytest.param(d, marks=pytest.mark.skipif(not isa.onednn_supports(d)[0],
+                                                        reason=f"{d}: {isa.onednn_supports(d)[1]}"))
+               for d in ("bfloat16", "float16")]
+NO_HALF = [d for d in ("bfloat16", "float16") if not isa.onednn_supports(d)[0]]
+
+
 def test_packed_conv_equals_the_module_for_every_conv_kind_and_batch():
     torch.manual_seed(0)
     cases = [(torch.nn.Conv1d(6, 8, 5, padding=2), (2, 6, 16)), (torch.nn.Conv1d(6, 8, 3, 2, 1), (2, 6, 16)),
@@ -364,14 +371,25 @@ def test_packed_conv_equals_the_module_for_every_conv_kind_and_batch():
             for batch in (shape[0], 3):  # packed for one batch size, correct for another
                 x = torch.randn(batch, *shape[1:])
                 torch.testing.assert_close(packed(x), conv(x), atol=1e-5, rtol=1e-5)
-            half = PackedConv(conv, torch.Size(shape), torch.bfloat16)(x)
-            assert half.dtype == torch.float32
-            torch.testing.assert_close(half, conv(x), atol=0.05, rtol=0.05)
-        built_here = torch.nn.Conv1d(6, 8, 5, padding=2)  # inference tensors: no version counter
-        runner = PackedConvs(min_weight_bytes=0).begin("key")
+        built_here = torch.nn.Sequential(torch.nn.Conv1d(6, 8, 5, padding=2))  # inference tensors
+        assert pack_convs(built_here, min_bytes_1d=0) == 1
         x = torch.randn(2, 6, 16)
-        torch.testing.assert_close(runner(built_here, x), built_here(x), atol=1e-5, rtol=1e-5)
-        assert len(runner.begin("key")) == 1 and len(runner.begin("other key")) == 0
+        want = torch.nn.functional.conv1d(x, built_here[0].weight, built_here[0].bias, padding=2)
+        torch.testing.assert_close(built_here(x), want, atol=1e-5, rtol=1e-5)
+        assert num_packed(built_here, built=True) == 1
+        clear_packed(built_here)
+        assert num_packed(built_here, built=True) == 0 and num_packed(built_here) == 1
+        assert unpack_convs(built_here) == 1 and type(built_here[0]) is torch.nn.Conv1d
+
+
+@pytest.mark.parametrize("dtype", HALF_DTYPES)
+def test_packed_conv_at_half_width_is_close_where_the_cpu_has_it(dtype):
+    conv = torch.nn.Conv2d(3, 8, 7, 2, 3, bias=False)
+    x = torch.randn(2, 3, 20, 20)
+    with torch.inference_mode():
+        half = PackedConv(conv, x.shape, getattr(torch, dtype))(x)
+        assert half.dtype == torch.float32
+        torch.testing.assert_close(half, conv(x), atol=0.05, rtol=0.05)
 
 
 # images large enough for a 2x2 trunk feature map, so the image features depend on the weights
@@ -382,7 +400,9 @@ PACKED_META = {"obs": {"left_rgb": {"shape": [3, 64, 64], "type": "rgb"},
 
 def packed_diffusion(**kw):
     # 256 channels: the U-Net's 256x256 convolutions are large enough to be packed, the others not
-    return tiny_diffusion(PACKED_META, down_dims=[64, 256], inference_backend="onednn", crop_shape=[56, 56], **kw)
+    policy = tiny_diffusion(PACKED_META, down_dims=[64, 256], crop_shape=[56, 56], **kw)
+    assert prepare_inference(policy, "float32") == "float32"
+    return policy
 
 
 def predict(policy, obs, seed, **settings):
@@ -396,21 +416,31 @@ def predict(policy, obs, seed, **settings):
     return out
 
 
+def plain_copy_predict(policy, obs, seed):
+    """The same weights through the modules' own calls and diffusion_policy's per-step sampler."""
+    import copy
+
+    plain = copy.deepcopy(policy)
+    prepare_inference(plain, "plain")
+    assert num_packed(plain) == 0
+    return predict(plain, obs, seed, fast_inference=False)
+
+
 def test_diffusion_onednn_packed_path_equals_reference_and_never_serves_stale_weights():
     torch.manual_seed(0)
     batch = synthetic_batch(PACKED_META, batch_size=2)
     policy = packed_diffusion()
     policy.set_normalizer(fit_normalizer(batch, PACKED_META))
-    train(policy, batch, 2)
+    train(policy, batch, 2)  # training calls run the modules' own forward (gradients)
     obs = obs_window(batch, 2)
     packed = predict(policy, obs, 1)
-    assert policy.model.num_packed_convs() > 0 and policy.obs_encoder.num_packed_convs() > 0  # oneDNN ran
-    ref = predict(policy, obs, 1, fast_inference=False)
+    assert num_packed(policy.model, built=True) > 0 and num_packed(policy.obs_encoder, built=True) > 0
+    ref = plain_copy_predict(policy, obs, 1)
     torch.testing.assert_close(packed, ref, atol=1e-5, rtol=1e-5)
 
     # a policy holding packed weights pickles (sim workers) without them, and predicts the same
     shipped = pickle.loads(pickle.dumps(policy))
-    assert shipped.model.num_packed_convs() == 0
+    assert num_packed(shipped.model, built=True) == 0
     torch.testing.assert_close(predict(shipped, obs, 1), packed, atol=1e-5, rtol=1e-5)
 
     # EMA: deepcopy of a policy holding packed weights, then in-place updates of its weights
@@ -421,7 +451,7 @@ def test_diffusion_onednn_packed_path_equals_reference_and_never_serves_stale_we
     ema.step(policy)  # foreach lerp, no train()/load_state_dict on the averaged model
     after = predict(averaged, obs, 2)
     assert not torch.allclose(after, before)
-    torch.testing.assert_close(after, predict(averaged, obs, 2, fast_inference=False), atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(after, plain_copy_predict(averaged, obs, 2), atol=1e-5, rtol=1e-5)
 
     # in-place edits of single packed weights (U-Net, image trunk) only
     policy.eval()
@@ -432,38 +462,80 @@ def test_diffusion_onednn_packed_path_equals_reference_and_never_serves_stale_we
             weight.add_(torch.randn_like(weight) * weight.std())
         after = predict(policy, obs, 3)
         assert not torch.allclose(after, before)
-        torch.testing.assert_close(after, predict(policy, obs, 3, fast_inference=False), atol=1e-5, rtol=1e-5)
+        torch.testing.assert_close(after, plain_copy_predict(policy, obs, 3), atol=1e-5, rtol=1e-5)
 
     # load_state_dict: the next prediction uses the loaded weights
     other = packed_diffusion()
     other.set_normalizer(fit_normalizer(batch, PACKED_META))
     other.eval()
-    want = predict(other, obs, 4, fast_inference=False)
+    want = plain_copy_predict(other, obs, 4)
     assert not torch.allclose(predict(policy, obs, 4), want)
     policy.load_state_dict(other.state_dict())
     torch.testing.assert_close(predict(policy, obs, 4), want, atol=1e-5, rtol=1e-5)
+    fresh = tiny_diffusion(PACKED_META, down_dims=[64, 256], crop_shape=[56, 56])  # never packed
+    fresh.set_normalizer(fit_normalizer(batch, PACKED_META))
+    assert set(policy.state_dict()) == set(fresh.state_dict())  # packing adds nothing to checkpoints
 
 
-def test_diffusion_half_precision_inference_is_opt_in_and_close():
+@pytest.mark.parametrize("dtype", HALF_DTYPES)
+def test_diffusion_half_precision_inference_is_opt_in_and_close(dtype):
     torch.manual_seed(0)
     batch = synthetic_batch(PACKED_META, batch_size=2)
     policy = packed_diffusion()
     policy.set_normalizer(fit_normalizer(batch, PACKED_META))
     policy.eval()
     obs = obs_window(batch, 2)
-    assert policy.inference_dtype == "float32"
-    assert OmegaConf.load(CONFIG_DIR / "diffusion_unet.yaml").inference_dtype == "float32"
-    ref = predict(policy, obs, 5, fast_inference=False)
-    for dtype in ("float16", "bfloat16"):
-        half = predict(policy, obs, 5, inference_dtype=dtype)
-        assert torch.isfinite(half).all() and not torch.equal(half, ref)
-        torch.testing.assert_close(half[..., :3], ref[..., :3], atol=0.05, rtol=0)  # metres
-    with pytest.raises(ValueError, match="inference_dtype"):
-        tiny_diffusion(inference_dtype="int8")
-    with pytest.raises(ValueError, match="inference_backend"):
-        tiny_diffusion(inference_dtype="bfloat16", inference_backend="torch")
-    with pytest.raises(ValueError, match="inference_backend"):
-        tiny_diffusion(inference_backend="mkl")
+    ref = plain_copy_predict(policy, obs, 5)
+    assert prepare_inference(policy, dtype) == dtype
+    half = predict(policy, obs, 5)
+    assert torch.isfinite(half).all() and not torch.equal(half, ref)
+    torch.testing.assert_close(half[..., :3], ref[..., :3], atol=0.05, rtol=0)  # metres
+
+
+@pytest.mark.parametrize("dtype", NO_HALF or [pytest.param("none", marks=pytest.mark.skip(
+    reason="this CPU runs every half-width mode natively; the fallback is tested where it does not "
+           "(or with CHICGRASP_FORCE_FP32=1)"))])
+def test_half_precision_the_cpu_lacks_falls_back_to_float32_with_one_line(dtype, caplog):
+    torch.manual_seed(0)
+    batch = synthetic_batch(PACKED_META, batch_size=2)
+    policy = packed_diffusion()
+    policy.set_normalizer(fit_normalizer(batch, PACKED_META))
+    policy.eval()
+    obs = obs_window(batch, 2)
+    want = predict(policy, obs, 6)
+    isa.fallback.cache_clear()
+    with caplog.at_level("WARNING", logger="chicgrasp.accel"):
+        assert prepare_inference(policy, dtype) == "float32"
+        assert prepare_inference(policy, dtype) == "float32"  # said once per process
+    lines = [r.getMessage() for r in caplog.records if r.name == "chicgrasp.accel"]
+    assert len(lines) == 1 and f"inference={dtype} was asked; running float32" in lines[0], lines
+    assert all(m.pack_dtype == torch.float32 for m in policy.modules() if hasattr(m, "_unpacked_class"))
+    torch.testing.assert_close(predict(policy, obs, 6), want, atol=1e-6, rtol=1e-6)
+
+
+def test_inference_modes_resolve_per_device_and_reject_unknown_names():
+    assert INFERENCE_MODES == ("auto", "plain", "float32", "bfloat16", "float16")
+    assert resolve_inference_mode("auto", "cpu") == ("float32", "")
+    assert resolve_inference_mode("plain", "cpu") == ("plain", "")
+    assert resolve_inference_mode("auto", "cuda") == ("plain", "")
+    runs, why = resolve_inference_mode("float16", "cuda")
+    assert runs == "plain" and "CPU" in why
+    with pytest.raises(ValueError, match="inference='int8'"):
+        resolve_inference_mode("int8", "cpu")
+    assert "inference_dtype" not in OmegaConf.load(CONFIG_DIR / "diffusion_unet.yaml")
+    # the lstm / ibc encoders' trunks are packed too, and predict the same as the plain path
+    torch.manual_seed(0)
+    batch = synthetic_batch(PACKED_META, batch_size=2, steps=10)
+    for policy in (IbcDfoPolicy(PACKED_META, horizon=2, n_obs_steps=2, n_action_steps=1, crop_shape=[56, 56],
+                                hidden_dim=32, train_n_neg=8, pred_n_samples=16, pred_n_iter=1),):
+        policy.set_normalizer(fit_normalizer(batch, PACKED_META))
+        policy.eval()
+        obs = {k: v[:, :2] for k, v in batch["obs"].items()}
+        torch.manual_seed(7)
+        ref = policy.predict_action(obs)["action_pred"]
+        assert prepare_inference(policy) == "float32" and num_packed(policy.obs_encoder) > 0
+        torch.manual_seed(7)
+        torch.testing.assert_close(policy.predict_action(obs)["action_pred"], ref, atol=1e-4, rtol=1e-4)
 
 
 # ---------------------------------------------------------------------------- encoder, errors

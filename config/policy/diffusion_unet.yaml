@@ -41,9 +41,5 @@ jaw_loss_weight: 1.0
 
 # precompute FiLM per call + cached schedule (same math as the per-step path)
 fast_inference: true
-# auto: on a CPU, U-Net and image-trunk convolutions with weights prepacked once for oneDNN (repacked when the
-# weights change; float32, equal up to summation order); torch: the modules' own calls
-inference_backend: auto
-# float16 | bfloat16 (opt-in, oneDNN): U-Net weights at half width, ~1.3x / ~1.6x faster than
-# float32 in bench_policy's reference setting, but the actions move by ~1 mm / ~1 cm
-inference_dtype: float32
+# oneDNN-packed / half-width CPU inference is not a policy setting: it is applied to a loaded
+# policy (load_policy / eval_sim.py --inference / eval_real inference=; diffusion_policy.accel)

@@ -16,13 +16,9 @@ from diffusers import DDIMScheduler, DDPMScheduler
 
 from diffusion_policy.action import JAWS, POS
 from diffusion_policy.common.normalizer import LinearNormalizer
-from diffusion_policy.model.common.packed_conv import onednn_available, packed_dtype, run_conv
 from diffusion_policy.model.diffusion.conditional_unet1d import ConditionalUnet1D
 from diffusion_policy.model.vision.obs_encoder import ObsEncoder, ShapeMetaError, parse_shape_meta
 from diffusion_policy.policy.policy_io import check_action_batch, decode_action, flatten_time, normalize_obs
-
-
-INFERENCE_BACKENDS = ("auto", "onednn", "torch")
 
 
 class DiffusionUnetPolicy(nn.Module):
@@ -37,13 +33,8 @@ class DiffusionUnetPolicy(nn.Module):
     of grasps high enough to drop a leg); 1.5 leaves that margin while still stopping a diverging sample.
     ``fast_inference``: sample with FiLM precomputed once per call and cached schedules (same
     math as the per-step path, which stays available with ``fast_inference=False``).
-    ``inference_backend`` (fast path only): ``"onednn"`` runs the U-Net's and the image trunks'
-    convolutions with weights prepacked once for oneDNN (CPU; repacked whenever the weights change,
-    so never stale; equal to the plain path up to float32 summation order), ``"torch"`` with the
-    modules' own calls, ``"auto"`` picks oneDNN on a CPU that has it. ``inference_dtype`` float16
-    or bfloat16 (opt-in, oneDNN only) packs the U-Net's weights and runs its convolutions at half
-    width: half the bytes per denoising step, but rounded weights and activations move the actions
-    (benchmarks/bench_policy.py prints by how much); the encoder stays float32.
+    Device-specific speed-ups (oneDNN-packed or half-width convolutions on a CPU) are not settings
+    of the policy: ``diffusion_policy.accel.prepare_inference`` applies them to a loaded policy.
     """
 
     def __init__(self, shape_meta: Mapping, horizon: int = 16, n_obs_steps: int = 2,
@@ -57,8 +48,7 @@ class DiffusionUnetPolicy(nn.Module):
                  crop_shape: Sequence[int] | None = (84, 84), share_rgb_model: bool = False,
                  num_keypoints: int = 32, feature_dim: int = 64,
                  channels_last: bool = False, encoder_autocast: str | None = None, jaw_head: bool = False,
-                 jaw_head_hidden: int = 512, jaw_loss_weight: float = 1.0, fast_inference: bool = True,
-                 inference_backend: str = "auto", inference_dtype: str = "float32"):
+                 jaw_head_hidden: int = 512, jaw_loss_weight: float = 1.0, fast_inference: bool = True):
         super().__init__()
         self.obs_specs, action_shape = parse_shape_meta(shape_meta)
         if action_shape != (5,):
@@ -73,19 +63,11 @@ class DiffusionUnetPolicy(nn.Module):
             raise ValueError(f"prediction_type must be 'epsilon', 'sample' or 'v_prediction', got {prediction_type!r}")
         if clip_sample and not clip_sample_range > 0:
             raise ValueError(f"clip_sample_range must be > 0 (normalized units), got {clip_sample_range}")
-        if inference_backend not in INFERENCE_BACKENDS:
-            raise ValueError(f"inference_backend must be one of {INFERENCE_BACKENDS}, got {inference_backend!r}")
-        packed_dtype(inference_dtype)  # validates the name
-        if inference_dtype != "float32" and inference_backend == "torch":
-            raise ValueError(f"inference_dtype={inference_dtype!r} needs inference_backend 'onednn' or 'auto' "
-                             f"(the torch backend runs float32)")
         self.horizon, self.n_obs_steps, self.n_action_steps = int(horizon), int(n_obs_steps), int(n_action_steps)
         self.action_dim = 5
         self.jaw_head_enabled = bool(jaw_head)
         self.jaw_loss_weight = float(jaw_loss_weight)
         self.fast_inference = bool(fast_inference)
-        self.inference_backend = inference_backend
-        self.inference_dtype = inference_dtype
         self.num_inference_steps = int(num_inference_steps)
         self.obs_encoder = ObsEncoder(shape_meta, crop_shape, share_rgb_model, num_keypoints, feature_dim,
                                        channels_last=channels_last, autocast_dtype=encoder_autocast)
@@ -127,10 +109,8 @@ class DiffusionUnetPolicy(nn.Module):
     def reset(self) -> None:
         """Stateless between calls."""
 
-    def _global_cond(self, nobs: Mapping[str, torch.Tensor], batch_size: int, packed: bool = False) -> torch.Tensor:
-        obs = flatten_time(nobs)
-        conv = self.obs_encoder.inference_convs(obs) if packed else run_conv
-        return self.obs_encoder(obs, conv).reshape(batch_size, -1)
+    def _global_cond(self, nobs: Mapping[str, torch.Tensor], batch_size: int) -> torch.Tensor:
+        return self.obs_encoder(flatten_time(nobs)).reshape(batch_size, -1)
 
     def compute_loss(self, batch: Mapping) -> tuple[torch.Tensor, dict]:
         if "obs" not in batch or "action" not in batch:
@@ -178,28 +158,12 @@ class DiffusionUnetPolicy(nn.Module):
             x = self.sampler.step(eps, t, x).prev_sample
         return x
 
-    def _use_onednn(self, device: torch.device) -> bool:
-        """Whether the fast path runs its convolutions with oneDNN-prepacked weights (class doc)."""
-        backend = self.inference_backend
-        on_cpu = device.type == "cpu"
-        if backend == "onednn" and (not on_cpu or not onednn_available()):
-            where = "this torch build has no oneDNN" if on_cpu else f"the policy is on {device}"
-            raise ValueError(f"inference_backend='onednn' runs on a CPU with oneDNN, but {where}; set "
-                             f"policy.inference_backend to 'auto' or 'torch'")
-        use = backend == "onednn" or (backend == "auto" and on_cpu and onednn_available())
-        if not use and self.inference_dtype != "float32":
-            raise ValueError(f"inference_dtype={self.inference_dtype!r} runs on the oneDNN backend (CPU), "
-                             f"but the policy is on {device}; set policy.inference_dtype=float32")
-        return use
-
-    def _sample_fast(self, cond: torch.Tensor, noise: torch.Tensor, packed: bool = False) -> torch.Tensor:
+    def _sample_fast(self, cond: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
         timesteps = self._timesteps()
         films = self.model.film_for_steps(timesteps, cond)
-        conv = (self.model.packed_convs(tuple(noise.shape), noise.device, packed_dtype(self.inference_dtype))
-                if packed else run_conv)
         x = noise
         for t, film in zip(timesteps, films):
-            eps = self.model.forward_film(x, film, conv)
+            eps = self.model.forward_film(x, film)
             x = self.sampler.step(eps, t, x).prev_sample
         return x
 
@@ -210,11 +174,10 @@ class DiffusionUnetPolicy(nn.Module):
         with torch.inference_mode():
             nobs = normalize_obs(self.normalizer, obs, self.obs_specs, self.n_obs_steps, "obs", last=True)
             bsz = next(iter(nobs.values())).shape[0]
-            packed = self.fast_inference and self._use_onednn(next(iter(nobs.values())).device)
-            cond = self._global_cond(nobs, bsz, packed)
+            cond = self._global_cond(nobs, bsz)
             noise = torch.randn(bsz, self.horizon, self.diffused_dim, device=cond.device, dtype=cond.dtype)
             if self.fast_inference:
-                nsample = self._sample_fast(cond, noise, packed)
+                nsample = self._sample_fast(cond, noise)
             else:
                 nsample = self._sample_reference(cond, noise)
             jaw_logits = None

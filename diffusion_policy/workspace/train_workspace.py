@@ -338,9 +338,19 @@ class TrainWorkspace:
         return train, val
 
     def build_policy(self, normalizer):
+        """The configured policy on the training device, with the speed-ups that device supports
+        applied from outside the model classes (``accel.prepare_training``: GEMM convolution
+        gradients on a CPU), before the optimizer and the EMA copy exist."""
+        from diffusion_policy.accel import prepare_training
+
         policy = instantiate_node(self.cfg.policy)
         policy.set_normalizer(normalizer)
-        return move_to(policy, self.device)
+        policy = move_to(policy, self.device)
+        try:
+            prepare_training(policy, self.device, self.cfg.training.get("gemm_conv_grad", "auto"))
+        except ValueError as e:
+            raise TrainingConfigError(str(e)) from None
+        return policy
 
     def build_ema(self, policy) -> EMAModel | None:
         node = self.cfg.ema

@@ -4,8 +4,7 @@ The conditioning vector is [diffusion-step embedding, global observation feature
 FiLM projection is linear in that concatenation, the observation part and the step part can be
 computed separately: ``film_for_steps`` does it once per sampling call, and ``forward_film`` runs
 the denoiser with those precomputed scales and biases (same math, no per-step projection).
-``forward_film`` takes a convolution runner, so inference on a CPU can run every convolution with
-weights prepacked for oneDNN (``packed_convs(sample.shape, device)``) instead of the modules' own calls.
+A plain torch module: CPU speed-ups are applied from outside (``diffusion_policy.accel``).
 """
 from __future__ import annotations
 
@@ -15,9 +14,6 @@ from typing import Sequence
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
-
-from diffusion_policy.model.common.packed_conv import ConvRunner, PackedWeights, run_conv
-from diffusion_policy.model.conv_weight_grad import use_gemm_weight_grad
 
 
 class SinusoidalPosEmb(nn.Module):
@@ -39,11 +35,6 @@ class Conv1dBlock(nn.Sequential):
         super().__init__(nn.Conv1d(in_channels, out_channels, kernel_size, padding=kernel_size // 2),
                          nn.GroupNorm(n_groups, out_channels), nn.Mish())
 
-    def run(self, x: torch.Tensor, conv: ConvRunner = run_conv) -> torch.Tensor:
-        """``forward`` with the convolution run by ``conv(module, x)``."""
-        conv_layer, norm, act = self
-        return act(norm(conv(conv_layer, x)))
-
 
 class ConditionalResidualBlock1D(nn.Module):
     """Two conv blocks; the first one's output is modulated as ``scale * h + bias`` (FiLM)."""
@@ -63,16 +54,14 @@ class ConditionalResidualBlock1D(nn.Module):
         """(B, cond_dim) -> (B, 2C, 1) [scale; bias] (or (B, C, 1) bias only)."""
         return self.cond_linear(F.mish(cond)).unsqueeze(-1)
 
-    def forward_film(self, x: torch.Tensor, film: torch.Tensor, conv: ConvRunner = run_conv) -> torch.Tensor:
-        out = self.blocks[0].run(x, conv)
+    def forward_film(self, x: torch.Tensor, film: torch.Tensor) -> torch.Tensor:
+        out = self.blocks[0](x)
         if self.cond_predict_scale:
             scale, bias = film[:, :self.out_channels], film[:, self.out_channels:]
             out = torch.addcmul(bias, scale, out)
         else:
             out = out + film
-        out = self.blocks[1].run(out, conv)
-        residual = x if isinstance(self.residual_conv, nn.Identity) else conv(self.residual_conv, x)
-        return out + residual
+        return self.blocks[1](out) + self.residual_conv(x)
 
     def forward(self, x: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
         return self.forward_film(x, self.film(cond))
@@ -88,7 +77,7 @@ class Upsample1d(nn.ConvTranspose1d):
         super().__init__(dim, dim, 4, 2, 1)
 
 
-class ConditionalUnet1D(PackedWeights, nn.Module):
+class ConditionalUnet1D(nn.Module):
     """(B, T, input_dim) noisy sequence, diffusion step, (B, global_cond_dim) -> (B, T, input_dim)."""
 
     def __init__(self, input_dim: int, global_cond_dim: int, diffusion_step_embed_dim: int = 256,
@@ -124,8 +113,6 @@ class ConditionalUnet1D(PackedWeights, nn.Module):
                                         nn.Conv1d(start, int(input_dim), 1))
         self.res_blocks = [m for m in self.modules() if isinstance(m, ConditionalResidualBlock1D)]
         self._n_levels = len(in_out)
-        use_gemm_weight_grad(self)  # CPU training: GEMM gradients where oneDNN's are slow (same math)
-        self._init_packed_weights()  # oneDNN inference copies of the conv weights, never in state_dict
 
     def _cond(self, timesteps: torch.Tensor, global_cond: torch.Tensor) -> torch.Tensor:
         if timesteps.dim() == 0:
@@ -148,28 +135,24 @@ class ConditionalUnet1D(PackedWeights, nn.Module):
             per_block.append((step_part[:, None, :] + obs_part[None]).unsqueeze(-1))  # (S, B, 2C, 1)
         return [[f[s] for f in per_block] for s in range(timesteps.shape[0])]
 
-    def forward_film(self, sample: torch.Tensor, films: Sequence[torch.Tensor],
-                     conv: ConvRunner = run_conv) -> torch.Tensor:
-        """Denoise with precomputed FiLM tensors (one per residual block, in ``res_blocks`` order);
-        every convolution runs as ``conv(module, x)`` (the module's own call by default)."""
+    def forward_film(self, sample: torch.Tensor, films: Sequence[torch.Tensor]) -> torch.Tensor:
+        """Denoise with precomputed FiLM tensors (one per residual block, in ``res_blocks`` order)."""
         x = sample.transpose(1, 2)
         it = iter(films)
         skips = []
         for res1, res2, down in self.down_modules:
-            x = res1.forward_film(x, next(it), conv)
-            x = res2.forward_film(x, next(it), conv)
+            x = res1.forward_film(x, next(it))
+            x = res2.forward_film(x, next(it))
             skips.append(x)
-            x = x if isinstance(down, nn.Identity) else conv(down, x)
+            x = down(x)
         for res in self.mid_modules:
-            x = res.forward_film(x, next(it), conv)
+            x = res.forward_film(x, next(it))
         for res1, res2, up in self.up_modules:
             x = torch.cat([x, skips.pop()], dim=1)
-            x = res1.forward_film(x, next(it), conv)
-            x = res2.forward_film(x, next(it), conv)
-            x = conv(up, x)
-        block, out_conv = self.final_conv
-        x = conv(out_conv, block.run(x, conv))
-        return x.transpose(1, 2)
+            x = res1.forward_film(x, next(it))
+            x = res2.forward_film(x, next(it))
+            x = up(x)
+        return self.final_conv(x).transpose(1, 2)
 
     def forward(self, sample: torch.Tensor, timestep: torch.Tensor | int, global_cond: torch.Tensor) -> torch.Tensor:
         if not torch.is_tensor(timestep):

@@ -12,9 +12,7 @@ from typing import Mapping, Sequence
 import torch
 import torch.nn as nn
 
-from diffusion_policy.model.common.packed_conv import ConvRunner, PackedWeights, run_conv
-from diffusion_policy.model.conv_weight_grad import use_gemm_weight_grad
-from diffusion_policy.model.vision.resnet import resnet18_trunk, run_trunk
+from diffusion_policy.model.vision.resnet import resnet18_trunk
 from diffusion_policy.model.vision.spatial_softmax import SpatialSoftmax
 
 OBS_TYPES = ("rgb", "low_dim")
@@ -146,7 +144,7 @@ class ImageFeatureHead(nn.Module):
         return self.linear(self.pool(feature_map))
 
 
-class ObsEncoder(PackedWeights, nn.Module):
+class ObsEncoder(nn.Module):
     """``{key: (N, ...)}`` normalized observations -> ``(N, out_dim)`` features.
 
     ``share_rgb_model``: one ResNet trunk for every camera (cameras batched through it together),
@@ -155,11 +153,8 @@ class ObsEncoder(PackedWeights, nn.Module):
     ``channels_last``: keep trunk weights and images NHWC (oneDNN's preferred layout).
     ``autocast_dtype``: e.g. ``"bfloat16"`` runs the image path under autocast (mixed precision,
     weights stay float32; about 2x faster ResNet training on CPUs with AMX); ``None`` = float32.
-    ``inference_convs(obs)``: a runner with the trunks' weights prepacked for oneDNN (CPU, float32,
-    repacked when the weights change) to pass to ``forward`` at inference.
+    Where a CPU has no native kernels for it, ``diffusion_policy.accel`` turns it off with one line.
     """
-
-    packed_min_weight_bytes = 0  # convolutions over whole images: packing pays for every trunk layer
 
     def __init__(self, shape_meta: Mapping, crop_shape: Sequence[int] | None = (84, 84),
                  share_rgb_model: bool = False, num_keypoints: int = 32, feature_dim: int = 64,
@@ -205,8 +200,6 @@ class ObsEncoder(PackedWeights, nn.Module):
                 # checkpoints (safetensors) want contiguous tensors: hand out NCHW copies
                 self._register_state_dict_hook(_contiguous_state)
         self.out_dim = len(self.rgb_keys) * self.feature_dim + sum(shapes[k][0] for k in self.low_dim_keys)
-        use_gemm_weight_grad(self)  # CPU training: GEMM gradients where oneDNN's are slow (same math)
-        self._init_packed_weights()
 
     def _crop(self, x: torch.Tensor) -> torch.Tensor:
         if self.crop_shape is not None:
@@ -215,31 +208,22 @@ class ObsEncoder(PackedWeights, nn.Module):
             x = x.contiguous(memory_format=torch.channels_last)
         return x
 
-    def _image_features(self, obs: Mapping[str, torch.Tensor], conv: ConvRunner) -> list[torch.Tensor]:
+    def _image_features(self, obs: Mapping[str, torch.Tensor]) -> list[torch.Tensor]:
         if self.share_rgb_model:
             images = [self._crop(obs[k]) for k in self.rgb_keys]
             n = images[0].shape[0]
-            fmaps = run_trunk(self.trunks["shared"], torch.cat(images, dim=0), conv).split(n, dim=0)
+            fmaps = self.trunks["shared"](torch.cat(images, dim=0)).split(n, dim=0)
             return [self.heads[k](f) for k, f in zip(self.rgb_keys, fmaps)]
-        return [self.heads[k](run_trunk(self.trunks[k], self._crop(obs[k]), conv)) for k in self.rgb_keys]
+        return [self.heads[k](self.trunks[k](self._crop(obs[k]))) for k in self.rgb_keys]
 
-    def inference_convs(self, obs: Mapping[str, torch.Tensor]) -> ConvRunner:
-        """Convolution runner for ``forward(obs, conv)`` at inference: oneDNN-prepacked float32 trunk
-        weights (the plain runner when there is no image or the image path runs under autocast)."""
-        if not self.rgb_keys or self.autocast_dtype is not None:
-            return run_conv
-        first = obs[self.rgb_keys[0]]
-        key = tuple((k, tuple(obs[k].shape), self.training) for k in self.rgb_keys)
-        return self.packed_convs(key, first.device)
-
-    def forward(self, obs: Mapping[str, torch.Tensor], conv: ConvRunner = run_conv) -> torch.Tensor:
+    def forward(self, obs: Mapping[str, torch.Tensor]) -> torch.Tensor:
         features = []
         if self.rgb_keys:
             if self.autocast_dtype is not None:
                 device_type = obs[self.rgb_keys[0]].device.type
                 with torch.autocast(device_type=device_type, dtype=self.autocast_dtype):
-                    features += [f.float() for f in self._image_features(obs, run_conv)]
+                    features += [f.float() for f in self._image_features(obs)]
             else:
-                features += self._image_features(obs, conv)
+                features += self._image_features(obs)
         features += [obs[k] for k in self.low_dim_keys]
         return torch.cat(features, dim=-1)

@@ -5,11 +5,8 @@ statistics break under EMA and when one trunk sees several cameras with differen
 """
 from __future__ import annotations
 
-import torch
 import torch.nn as nn
 import torchvision
-
-from diffusion_policy.model.common.packed_conv import ConvRunner, run_conv
 
 
 def replace_batchnorm_with_groupnorm(module: nn.Module, channels_per_group: int = 16) -> nn.Module:
@@ -31,19 +28,3 @@ def resnet18_trunk(group_norm: bool = True) -> nn.Sequential:
         replace_batchnorm_with_groupnorm(trunk)
     return trunk
 
-
-def run_trunk(trunk: nn.Sequential, x: torch.Tensor, conv: ConvRunner = run_conv) -> torch.Tensor:
-    """``trunk(x)`` with every convolution run by ``conv(module, x)`` (torchvision's BasicBlock math)."""
-    if conv is run_conv:
-        return trunk(x)
-    conv1, norm1, relu, pool, *layers = trunk
-    x = pool(relu(norm1(conv(conv1, x))))
-    for layer in layers:
-        for block in layer:
-            out = block.relu(block.bn1(conv(block.conv1, x)))
-            out = block.bn2(conv(block.conv2, out))
-            if block.downsample is not None:
-                down_conv, down_norm = block.downsample
-                x = down_norm(conv(down_conv, x))
-            x = block.relu(out + x)
-    return x

@@ -10,7 +10,8 @@ output has at most ``max_positions`` positions; the gradients
 equal the native ones up to float32 summation order (closer than oneDNN's own 1- vs 2-thread
 results). They are drop-in ``nn.Conv1d`` / ``nn.Conv2d`` subclasses (same parameters, same
 state_dict); ``use_gemm_weight_grad(module)`` converts a model in place and
-``use_native_weight_grad(module)`` converts it back. Never changes a forward result.
+``use_native_weight_grad(module)`` converts it back. Never changes a forward result. The training
+workspace applies it to CPU runs (``accel.prepare_training``); the model classes never import it.
 """
 from __future__ import annotations
 

@@ -1,0 +1,128 @@
+"""What this CPU and this torch build can run, asked once per process, and the one-line fallbacks.
+
+Machines that run this project differ: Intel Xeons with AVX-512 and AMX run oneDNN's bfloat16 and
+float16 kernels natively; an AMD EPYC with AVX2 only has neither (oneDNN's float16 weight reorder
+raises ``fp16 path needs the cpu support avx_ne_convert or avx512_fp16`` there). Every ISA-specific
+path asks :func:`onednn_supports` first; a path the CPU lacks falls back to float32 and says so in
+one log line (:func:`fallback`). Never raises for want of an ISA extension.
+
+``CHICGRASP_FORCE_FP32=1`` in the environment makes every half-width path report "unsupported"
+(the suite can then be run as an AVX2-only machine would run it).
+"""
+from __future__ import annotations
+
+import functools
+import logging
+import os
+import platform
+
+import torch
+
+log = logging.getLogger("chicgrasp.accel")
+
+FORCE_FP32_ENV = "CHICGRASP_FORCE_FP32"
+_HALF = {"bfloat16": torch.bfloat16, "float16": torch.float16}
+
+
+def force_fp32() -> bool:
+    return os.environ.get(FORCE_FP32_ENV, "").strip().lower() in ("1", "true", "yes", "on")
+
+
+@functools.lru_cache(maxsize=None)
+def cpu_model() -> str:
+    """The CPU's model name (``lscpu``'s "Model name"), for every figure a benchmark prints."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine() or "unknown CPU"
+
+
+@functools.lru_cache(maxsize=None)
+def cpu_flags() -> frozenset[str]:
+    """ISA flags of this CPU as the kernel reports them (empty where /proc/cpuinfo is missing)."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("flags"):
+                    return frozenset(line.split(":", 1)[1].split())
+    except OSError:
+        pass
+    return frozenset()
+
+
+def cpu_summary() -> str:
+    """e.g. ``AMD EPYC (AVX2; no AVX-512, no AMX)``: the CPU line every benchmark prints."""
+    flags = cpu_flags()
+    have = [name for name, flag in (("AVX2", "avx2"), ("AVX-512", "avx512f"), ("AMX", "amx_tile"),
+                                    ("AVX512-FP16", "avx512_fp16"), ("AVX-NE-CONVERT", "avx_ne_convert"))
+            if flag in flags]
+    lacks = [name for name, flag in (("AVX-512", "avx512f"), ("AMX", "amx_tile")) if flag not in flags]
+    parts = ", ".join(have) or "no AVX2"
+    if lacks:
+        parts += "; no " + ", no ".join(lacks)
+    return f"{cpu_model()} ({parts}; torch kernels: {torch.backends.cpu.get_cpu_capability()})"
+
+
+@functools.lru_cache(maxsize=None)
+def onednn_available() -> bool:
+    """oneDNN prepacked convolutions exist in this torch build and run here (float32 probe)."""
+    ops = getattr(torch.ops, "mkldnn", None)
+    if not (torch.backends.mkldnn.is_available() and ops is not None
+            and hasattr(ops, "_convolution_pointwise") and hasattr(ops, "_reorder_convolution_weight")):
+        return False
+    return _probe(torch.float32) is None
+
+
+def _probe(dtype: torch.dtype) -> str | None:
+    """Pack and run one tiny 2-D convolution at ``dtype`` with oneDNN: None, or why it failed."""
+    try:
+        with torch.inference_mode():
+            w = torch.randn(8, 8, 1, 3).to(dtype)
+            x = torch.randn(1, 8, 1, 16).to(dtype)
+            ops = torch.ops.mkldnn
+            packed = ops._reorder_convolution_weight(w, [0, 1], [1, 1], [1, 1], 1, list(x.shape))
+            y = ops._convolution_pointwise(x, packed, None, [0, 1], [1, 1], [1, 1], 1, "none", [], "")
+            if not torch.isfinite(y.float()).all():
+                return "its test convolution gave non-finite values"
+    except (RuntimeError, TypeError, AttributeError) as e:
+        return str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+    return None
+
+
+@functools.lru_cache(maxsize=None)
+def onednn_supports(dtype_name: str) -> tuple[bool, str]:
+    """(supported, why not) for oneDNN convolutions at ``float32`` / ``bfloat16`` / ``float16`` on
+    this CPU: torch's own capability query first, then a one-time probe of the real kernels."""
+    if dtype_name == "float32":
+        return (True, "") if onednn_available() else (False, "this torch build has no usable oneDNN")
+    if dtype_name not in _HALF:
+        raise ValueError(f"unknown oneDNN dtype {dtype_name!r}; use float32, bfloat16 or float16")
+    if force_fp32():
+        return False, f"{FORCE_FP32_ENV}=1 is set"
+    if not onednn_available():
+        return False, "this torch build has no usable oneDNN"
+    query = {"bfloat16": torch.ops.mkldnn._is_mkldnn_bf16_supported,
+             "float16": torch.ops.mkldnn._is_mkldnn_fp16_supported}[dtype_name]
+    if not query():
+        need = "AVX-512 BF16 or AMX" if dtype_name == "bfloat16" else "AVX512-FP16 or AVX-NE-CONVERT"
+        return False, f"this CPU ({cpu_model()}) lacks {need}, which oneDNN's {dtype_name} kernels need"
+    failure = _probe(_HALF[dtype_name])
+    if failure is not None:
+        return False, f"oneDNN's {dtype_name} convolution failed its probe here: {failure}"
+    return True, ""
+
+
+def cpu_autocast_supported(dtype_name: str) -> tuple[bool, str]:
+    """Whether CPU autocast at ``dtype_name`` runs native kernels here (else it is emulated, slower
+    than float32): the same oneDNN capability as the packed convolutions."""
+    return onednn_supports(dtype_name)
+
+
+@functools.lru_cache(maxsize=None)
+def fallback(asked: str, runs: str, why: str) -> None:
+    """Say once per process that ``asked`` was asked, ``runs`` runs instead, and why."""
+    log.warning("%s was asked; running %s instead: %s", asked, runs, why)
