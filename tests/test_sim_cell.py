@@ -227,3 +227,24 @@ def test_pneumatic_jaw_closes_in_about_0p1_to_0p2_s(cell):
             mujoco.mj_step(m, d)
             t += m.opt.timestep
         assert 0.08 < t < 0.25, f"{jaw} jaw took {t:.3f} s to close"
+
+
+def test_importing_the_cell_hides_robosuites_import_noise_but_not_its_warnings():
+    """robosuite's five import-time lines (private macro file, robosuite_models, mink IK) are not
+    printed by our entry points; a warning robosuite logs later still reaches the user."""
+    import subprocess
+    import sys
+
+    code = ("import diffusion_policy.env.sim\n"
+            "from robosuite.utils.log_utils import ROBOSUITE_DEFAULT_LOGGER as log\n"
+            "log.warning('controller saturated')\n")
+    env = {k: v for k, v in os.environ.items() if k != "CHICGRASP_ROBOSUITE_IMPORT_WARNINGS"}
+    quiet = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120)
+    assert quiet.returncode == 0, quiet.stderr
+    out = quiet.stdout + quiet.stderr
+    assert "controller saturated" in out
+    for noise in ("robosuite_models", "private macro file", "mink-based"):
+        assert noise not in out, out
+    loud = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                          env={**env, "CHICGRASP_ROBOSUITE_IMPORT_WARNINGS": "1"})
+    assert "robosuite_models" in loud.stdout + loud.stderr
