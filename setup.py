@@ -52,6 +52,16 @@ setup(
     python_requires=">=3.11,<3.12",
     install_requires=INSTALL_REQUIRES,
     extras_require=EXTRAS,
-    include_package_data=True,
-    package_data={"diffusion_policy": ["env/sim/assets/**/*", "env/sim/config/**/*"]},
+    # the top-level train.py / eval_sim.py / ... of a checkout call the same functions
+    entry_points={"console_scripts": [
+        "chicgrasp-train = diffusion_policy.scripts.train:cli",
+        "chicgrasp-eval-sim = diffusion_policy.scripts.eval_sim:cli",
+        "chicgrasp-eval-real = diffusion_policy.scripts.eval_real:main",
+        "chicgrasp-demo-real = diffusion_policy.scripts.demo_real:main",
+        "chicgrasp-generate-demos = diffusion_policy.scripts.generate_sim_demos:cli",
+        "chicgrasp-checkpoint = diffusion_policy.common.checkpoint:main",
+    ]},
+    # the Hydra configs and carcass exemplars travel inside the package (the top-level config/ of a
+    # checkout links to diffusion_policy/config), so a wheel runs from any folder
+    package_data={"diffusion_policy": ["config/*.yaml", "config/*/*.yaml", "config/*/*/*.yaml"]},
 )

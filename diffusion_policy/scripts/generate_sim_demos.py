@@ -342,5 +342,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     return 0
 
 
-if __name__ == "__main__":
+def cli() -> None:
+    """``python -m diffusion_policy.scripts.generate_sim_demos`` / ``chicgrasp-generate-demos``."""
     sys.exit(main())
+
+
+if __name__ == "__main__":
+    cli()

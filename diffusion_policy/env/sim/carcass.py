@@ -26,11 +26,14 @@ SKIN_PRIORITY = 1  # below the pads (2), above the table (0)
 
 
 def default_carcass_dir() -> Path:
-    """``config/carcass`` of the repository (override with $CHICGRASP_CARCASS_DIR)."""
+    """The package's ``config/carcass`` (found in a wheel as in a checkout; override with
+    $CHICGRASP_CARCASS_DIR)."""
+    from diffusion_policy import CONFIG_DIR
+
     env = os.environ.get(CARCASS_DIR_ENV)
     if env:
         return Path(env)
-    return Path(__file__).resolve().parents[3] / "config" / "carcass"
+    return CONFIG_DIR / "carcass"
 
 
 @dataclass

@@ -1,0 +1,212 @@
+"""Evaluate a checkpoint (or the scripted expert) in the simulated ChicGrasp cell: the paper's Table I.
+
+    python eval_sim.py --checkpoint data/outputs/.../checkpoints/latest.ckpt --n 50
+    python eval_sim.py --policy scripted --n 50 --workers 2 --video 1
+
+N seeded episodes per exemplar through the hybrid controller (policy pick, scripted rehang), in
+parallel processes; prints Table I and writes results.json, episodes.csv, summary.csv, the
+figures and MP4s into the output directory. A thin CLI over SimRunner and eval_report.
+"""
+from __future__ import annotations
+
+import argparse
+import datetime as _dt
+import json
+import os
+import re
+import sys
+import time
+from pathlib import Path
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    from diffusion_policy.env.base import RGB_KEYS
+    from diffusion_policy.env_runner.sim_runner import DEFAULT_EVAL_SEED, DEFAULT_EXEMPLARS
+
+    p = argparse.ArgumentParser(
+        description="Evaluate a policy in the simulated ChicGrasp cell and print the paper's "
+                    "Table I (success per exemplar, execution time), with JSON/CSV results, "
+                    "figures and videos.")
+    who = p.add_mutually_exclusive_group(required=True)
+    who.add_argument("--checkpoint", help="checkpoint written by train.py")
+    who.add_argument("--policy", help="'scripted' (the scripted expert), 'scripted:<style>' or "
+                                      "just the style: naive, too_low, early_close, one_leg")
+    p.add_argument("--n", type=int, default=50, help="seeded episodes per exemplar")
+    p.add_argument("--exemplars", default=",".join(DEFAULT_EXEMPLARS),
+                   help="comma-separated carcass exemplars")
+    p.add_argument("--seed", type=int, default=DEFAULT_EVAL_SEED,
+                   help="seed of episode 0 of every exemplar (episode i uses seed + i; the demo "
+                        "generator uses seeds below 100000)")
+    p.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1),
+                   help="parallel processes (1 = in this process)")
+    p.add_argument("-o", "--output", help="output directory (default data/outputs/eval/"
+                                          "<date>_<time>_<name>)")
+    p.add_argument("--name", help="method name in the table (default: from the policy)")
+    p.add_argument("--video", type=int, default=0, metavar="N",
+                   help="save MP4s of the first N episodes of each exemplar")
+    p.add_argument("--device", default=None, help="torch device (default: cuda when present)")
+    p.add_argument("--cameras", default=None,
+                   help="comma-separated cameras to render (default: those the policy reads; "
+                        f"none for the scripted expert); from {', '.join(RGB_KEYS)}")
+    p.add_argument("--image-size", type=int, default=None,
+                   help="square camera size (default: the policy's shape_meta, else 96)")
+    p.add_argument("--max-pick-time", type=float, default=None, metavar="S",
+                   help="pick-phase budget in cell seconds before 'timeout' (controller default 30)")
+    p.add_argument("--set", dest="policy_overrides", action="append", default=[],
+                   metavar="KEY=VALUE",
+                   help="replace a key of the checkpoint's policy config at load (repeatable; "
+                        "YAML values), e.g. --set n_action_steps=4 --set num_inference_steps=8")
+    p.add_argument("--inference", default="auto", choices=["auto", "plain", "float32", "bfloat16", "float16"],
+                   help="how the loaded policy runs on a CPU: auto = oneDNN-packed float32 convolutions "
+                        "where torch has oneDNN; plain = the modules' own calls; bfloat16/float16 = "
+                        "half-width U-Net convolutions (opt-in, moves the actions; falls back to "
+                        "float32 with one line on a CPU without native kernels)")
+    p.add_argument("--timelines", type=int, default=2,
+                   help="episodes per exemplar drawn in the jaw-state timeline figure")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--cell-factory", default=None, help=argparse.SUPPRESS)
+    args = p.parse_args(argv)
+    if args.n < 1:
+        p.error("--n must be at least 1")
+    args.exemplars = [e.strip() for e in args.exemplars.split(",") if e.strip()]
+    if not args.exemplars:
+        p.error("--exemplars is empty; give e.g. chi_1,chi_2,chi_3")
+    if args.cameras is not None:
+        cams = [c.strip() for c in args.cameras.split(",") if c.strip()]
+        args.cameras = [] if cams in ([], ["none"]) else cams
+        bad = [c for c in args.cameras if c not in RGB_KEYS]
+        if bad:
+            p.error(f"--cameras: unknown camera(s) {bad}; choose from {', '.join(RGB_KEYS)}")
+    overrides = {}
+    for item in args.policy_overrides:
+        key, eq, value = item.partition("=")
+        if not eq or not key.strip():
+            p.error(f"--set {item!r}: use KEY=VALUE, e.g. --set n_action_steps=4")
+        import yaml
+
+        overrides[key.strip()] = yaml.safe_load(value)
+    if overrides and args.checkpoint is None:
+        p.error("--set changes a checkpoint's policy config; it needs --checkpoint")
+    args.policy_overrides = overrides
+    if args.policy is not None:
+        from diffusion_policy.env_runner.sim_runner import expert_styles
+
+        kind, _, style = args.policy.partition(":")
+        if kind in expert_styles() and not style:  # --policy naive == --policy scripted:naive
+            kind, style = "scripted", kind
+        if kind != "scripted" or (style and style not in expert_styles()):
+            p.error(f"--policy {args.policy!r}: use 'scripted', 'scripted:<style>' or a style "
+                    f"({', '.join(expert_styles())}); learned policies go through --checkpoint")
+        args.policy = f"scripted:{style}" if style else "scripted"
+    if args.checkpoint is not None and not Path(args.checkpoint).is_file():
+        p.error(f"--checkpoint {args.checkpoint}: no such file; point it at a checkpoint "
+                "written by train.py (e.g. <run>/checkpoints/latest.ckpt)")
+    return args
+
+
+def default_output_dir(name: str) -> Path:
+    stamp = _dt.datetime.now().strftime("%Y.%m.%d_%H.%M.%S")
+    safe = re.sub(r"[^A-Za-z0-9_.-]+", "_", name)
+    return Path("data/outputs/eval") / f"{stamp}_{safe}"
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    from diffusion_policy.common import eval_report
+    from diffusion_policy.env_runner.sim_runner import SimRunner
+
+    device = args.device
+    if device is None:
+        import torch
+
+        device = "cuda" if torch.cuda.is_available() else "cpu"
+    target = args.checkpoint if args.checkpoint else args.policy
+    cell_cfg = {}
+    if args.checkpoint:
+        from diffusion_policy.env_runner.sim_runner import checkpoint_task_info
+
+        try:  # the cell settings of the training run's rollouts, under the CLI's overrides
+            cell_cfg.update(checkpoint_task_info(args.checkpoint)["cell"])
+        except Exception as e:  # noqa: BLE001 - one line, whatever the reader raised
+            print(f"error: {args.checkpoint}: cannot read the checkpoint ({e})", file=sys.stderr)
+            return 2
+    if args.cameras is not None:
+        cell_cfg["cameras"] = args.cameras
+    elif args.policy is not None:
+        cell_cfg["cameras"] = []  # the expert reads oracle keys; videos render their own camera
+    if args.image_size is not None:
+        cell_cfg["image_hw"] = [args.image_size, args.image_size]
+    runner = SimRunner(cell=cell_cfg, exemplars=args.exemplars, n_episodes_per_exemplar=args.n,
+                       seed=args.seed, n_workers=args.workers, n_videos=args.video,
+                       device=device, n_timelines=args.timelines,
+                       progress=not args.no_progress, method_name=args.name, inference=args.inference,
+                       controller=({"max_pick_time_s": args.max_pick_time}
+                                   if args.max_pick_time else None),
+                       **({"cell_factory": args.cell_factory} if args.cell_factory else {}))
+    try:
+        agent = runner.agent_spec(target, policy_overrides=args.policy_overrides)
+    except (FileNotFoundError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    name = args.name or agent.method_name
+    out = Path(args.output) if args.output else default_output_dir(name)
+    try:
+        from diffusion_policy.env_runner.sim_runner import validate_exemplars
+
+        validate_exemplars(runner.exemplars, runner.cell_factory, runner.cell_config_for(agent))
+    except (FileNotFoundError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    out.mkdir(parents=True, exist_ok=True)
+    # every episode is appended to episodes.jsonl (flushed, fsynced) the moment it is done, so a
+    # crash or kill keeps what was evaluated; Ctrl-C still writes the report for those episodes
+    log_path = out / "episodes.jsonl"
+    log = open(log_path, "w", encoding="utf-8")
+
+    def log_record(record):
+        log.write(json.dumps(eval_report._finite_or_none(json.loads(json.dumps(
+            record, default=eval_report._json_default)))) + "\n")
+        log.flush()
+        os.fsync(log.fileno())
+
+    t0 = time.perf_counter()
+    try:
+        res = runner.evaluate(agent, video_dir=out / "videos", method=name, on_record=log_record,
+                              stop_on_interrupt=True)
+    finally:
+        log.close()
+    wall = time.perf_counter() - t0
+    n_total = len(res["rows"])
+    if n_total == 0:
+        print(f"interrupted before any episode finished; nothing to report in {out}",
+              file=sys.stderr)
+        return 130
+    metadata = dict(
+        command=" ".join(["eval_sim.py"] + list(sys.argv[1:] if argv is None else argv)),
+        checkpoint=args.checkpoint, policy=args.policy, method=name, exemplars=args.exemplars,
+        policy_overrides=args.policy_overrides, inference=args.inference, n_per_exemplar=args.n, seed=args.seed, workers=args.workers, device=device,
+        cell=runner.cell_config_for(agent), wall_time_s=wall, interrupted=res["interrupted"],
+        finished_at=_dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+        videos=[os.path.relpath(v, out) for v in res["videos"]])
+    paths = eval_report.write_report(res["rows"], out, timelines=res["timelines"],
+                                     metadata=metadata)
+    print()
+    eval_report.print_table_i(res["rows"], title=f"Table I: {name} in the simulated cell "
+                                                  f"({args.n} episodes per exemplar)")
+    if res["interrupted"]:
+        print(f"interrupted: report covers the {n_total} finished episodes")
+    print(f"{n_total} episodes in {wall:.1f} s ({n_total / (wall / 60.0):.1f} episodes/min, "
+          f"{args.workers} worker(s)); results in {out}")
+    print("files: " + ", ".join(sorted(p.name for p in paths.values()))
+          + (f", {len(res['videos'])} MP4s in videos/" if res["videos"] else ""))
+    return 130 if res["interrupted"] else 0
+
+
+def cli() -> None:
+    """``eval_sim.py`` / ``chicgrasp-eval-sim``."""
+    sys.exit(main())
+
+
+if __name__ == "__main__":
+    cli()
