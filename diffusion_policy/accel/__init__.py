@@ -75,7 +75,8 @@ def _encoder_autocast_fallback(policy: nn.Module, device: torch.device) -> None:
 
 def prepare_inference(policy: nn.Module, mode: str = "auto", device: torch.device | str | None = None) -> str:
     """Make ``policy`` run its inference the way ``mode`` asks (module doc), in place; returns the
-    mode that runs. Call again with another mode to switch; ``plain`` undoes every packing."""
+    mode that runs (also left on ``policy.inference_runs``). Call again with another mode to
+    switch; ``plain`` undoes every packing."""
     if device is None:
         device = next(policy.parameters()).device
     device = torch.device(device)
@@ -86,6 +87,7 @@ def prepare_inference(policy: nn.Module, mode: str = "auto", device: torch.devic
     if runs != "plain":
         pack_convs(policy, dtype_1d=packed_dtype(runs))
     _encoder_autocast_fallback(policy, device)
+    policy.inference_runs = runs  # what runs (for logs and results files)
     return runs
 
 

@@ -11,6 +11,12 @@ Layout (single file ``<name>.ckpt``, a plain safetensors file):
 Writing goes to a temporary file in the same folder, is flushed and fsynced, then renamed over
 the target and the folder fsynced: a kill at any moment leaves the previous checkpoint intact.
 Reading uses ``safetensors`` and ``json``/``yaml`` only; nothing here may ever unpickle.
+
+A checkpoint is data people download and share, and its config names what to build: before
+anything is instantiated (or even imported) from it, every Hydra ``_target_`` in the node to
+build, at any depth, must be on an explicit allow-list (:data:`POLICY_TARGETS`), and no value
+may be an OmegaConf interpolation (see :func:`check_targets`). ``python -m
+diffusion_policy.common.checkpoint PATH`` lists every ``_target_`` and whether it is allowed.
 """
 from __future__ import annotations
 
@@ -19,7 +25,7 @@ import os
 import random
 import tempfile
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Iterator, Mapping
 
 import numpy as np
 import torch
@@ -230,17 +236,172 @@ def read_checkpoint(path: str | os.PathLike, device: str | torch.device = "cpu",
     except Exception as e:  # safetensors raises its own error types for truncated headers
         raise CheckpointError(f"cannot read checkpoint {path}: {e}") from e
     config = yaml.safe_load(meta.get("config.yaml", "{}")) or {}
+    if not isinstance(config, dict):
+        raise CheckpointError(f"{path}: its config.yaml holds a {type(config).__name__}, not a "
+                              f"mapping; it was not written by save_checkpoint")
     state = unflatten_state(json.loads(meta.get("state.json", "{}")), rest) if with_state else {}
     return Checkpoint(path, config, state, model, ema or None)
 
 
+# ---------------------------------------------------------------------------------------------
+# What a checkpoint may build.
+#
+# What Hydra 1.3 calls (hydra/_internal/instantiate/_instantiate2.py, class _Keys, 1.3.8 here):
+# exactly one key names a callable, ``_target_``; any dict holding it is called, at any depth,
+# inside lists too, and the items of ``_args_`` (the positional arguments, a list) are
+# instantiated like any other value. ``_recursive_``, ``_convert_`` and ``_partial_`` are flags
+# (bools / a mode string), not callables, and 1.3 has no ``cls`` / ``class`` alias of
+# ``_target_`` (those were Hydra 1.0's, since removed; the only ``class`` key left in Hydra is
+# in its logging config, which a checkpoint never reaches). ``instantiate`` resolves the config
+# (``OmegaConf.resolve``) before it looks for targets, so an interpolation could turn into a
+# ``_target_`` (``${oc.decode:...}`` builds a dict from a string) or call whatever resolver the
+# process has registered; a saved config is already resolved, so interpolations are refused
+# instead of resolved, and the values checked are exactly the values Hydra gets.
+
+# Every ``_target_`` a checkpoint's ``policy`` node may name: the project's policies (their
+# models, encoders and diffusers schedulers are built inside them from plain settings, so no
+# config names those). Exact names only; to allow another, add its full dotted name here.
+POLICY_TARGETS = frozenset({
+    "diffusion_policy.policy.diffusion_unet.DiffusionUnetPolicy",
+    "diffusion_policy.policy.ibc_dfo.IbcDfoPolicy",
+    "diffusion_policy.policy.lstm_gmm.LstmGmmPolicy",
+})
+# What config/task/*.yaml puts under ``task`` (the dataset, the in-training sim runner). Nothing
+# rebuilds these from a checkpoint; the CLI lists them as allowed so a real file reads clean.
+TASK_TARGETS = frozenset({
+    "diffusion_policy.dataset.replay_dataset.ReplayDataset",
+    "diffusion_policy.env_runner.sim_runner.SimRunner",
+})
+# The allow-list of each top-level node of a saved config; a ``_target_`` anywhere else is refused.
+TARGETS_BY_NODE = {"policy": POLICY_TARGETS, "task": TASK_TARGETS}
+
+_NOT_TO_LOAD = "the file is not a checkpoint you should load"
+
+
+def _plain_config(node) -> Any:
+    """A DictConfig / ListConfig as plain containers with its interpolations left unresolved
+    (resolving runs resolvers); anything else as is."""
+    from omegaconf import OmegaConf
+
+    return OmegaConf.to_container(node, resolve=False) if OmegaConf.is_config(node) else node
+
+
+_CYCLE = object()  # what _walk yields for a container met again inside itself
+
+
+def _walk(node, key: str) -> Iterator[tuple[str, Any]]:
+    """(dotted key, value) of ``node`` and of everything in it, depth first in file order.
+
+    Iterative, and safe on what YAML anchors can build: a subtree shared many times over is
+    entered once per top-level node, whose allow-list is the same wherever it sits (its first
+    key there stands for all), and a container met again inside itself yields ``_CYCLE``
+    instead of looping."""
+    done: set[tuple[str, int]] = set()
+    on_path: set[int] = set()
+    stack: list[tuple[str, Any, bool]] = [(key, node, False)]
+    while stack:
+        k, v, leaving = stack.pop()
+        if leaving:
+            on_path.discard(id(v))
+            done.add((_top(k), id(v)))
+            continue
+        container = isinstance(v, (Mapping, list, tuple))
+        if container and id(v) in on_path:
+            yield k, _CYCLE
+            continue
+        yield k, v
+        if not container or (_top(k), id(v)) in done:
+            continue
+        on_path.add(id(v))
+        stack.append((k, v, True))
+        if isinstance(v, Mapping):
+            children = [(f"{k}.{ck}" if k else str(ck), cv) for ck, cv in v.items()]
+        else:
+            children = [(f"{k}[{i}]", cv) for i, cv in enumerate(v)]
+        stack.extend((ck, cv, False) for ck, cv in reversed(children))
+
+
+def _top(key: str) -> str:
+    """The top-level node of a dotted key: ``policy`` for ``policy.shape_meta[0]._target_``."""
+    return key.split(".", 1)[0].split("[", 1)[0]
+
+
+def find_targets(node, where: str = "policy") -> list[tuple[str, Any, str | None]]:
+    """Every ``_target_`` in ``node`` (a config node found at dotted key ``where``; ``""`` for a
+    whole config), at any depth, and every interpolation: ``(dotted key, value, problem)`` where
+    ``problem`` is None for an allow-listed target, else why it is refused. Imports nothing."""
+    out = []
+    for key, value in _walk(_plain_config(node), where):
+        if value is _CYCLE:
+            out.append((key, "<loop>", "contains itself (a YAML alias loop)"))
+            continue
+        if isinstance(value, str) and "${" in value:
+            # OmegaConf treats any string holding "${" as an interpolation (escaped ones too)
+            out.append((key, value, f"is the interpolation {value!r} (saved configs are "
+                                    f"resolved; resolving one could build or call what it "
+                                    f"names)"))
+        if not (isinstance(value, Mapping) and "_target_" in value):
+            continue
+        tkey, target = f"{key}._target_" if key else "_target_", value["_target_"]
+        top = _top(tkey) if key else "the top level"
+        allowed = TARGETS_BY_NODE.get(top, frozenset())
+        if not isinstance(target, str):
+            out.append((tkey, target, f"is a {type(target).__name__} ({target!r}), not the name "
+                                      f"of a class"))
+        elif target not in allowed:
+            out.append((tkey, target, (
+                f"is {target!r}, not one of the classes a checkpoint may build under {top} "
+                f"({', '.join(sorted(allowed))})" if allowed else
+                f"is {target!r}, and a checkpoint may build nothing under {top}")))
+        else:
+            out.append((tkey, target, None))
+    return out
+
+
+def check_targets(node, path, where: str = "policy", blame: str = "file") -> list[tuple[str, str]]:
+    """Refuse ``node`` (found at dotted key ``where`` in ``path``'s config) unless every
+    ``_target_`` in it, at any depth, is on the allow-list for ``where``
+    (:data:`TARGETS_BY_NODE`) and no value in it is an interpolation.
+
+    Call it before ``instantiate``, before importing any target, and again after applying
+    overrides (``blame="override"``: an override's value may hold a ``_target_`` too). Raises
+    :class:`CheckpointError` with one line naming the file, the key, the value and the fix;
+    returns the ``(dotted key, target)`` pairs it found, all allowed.
+    """
+    found = find_targets(node, where)
+    for key, value, problem in found:
+        if problem is not None:
+            fix = (_NOT_TO_LOAD if blame == "file" else
+                   "an override put it there; drop that override")
+            raise CheckpointError(f"{path}: {key} {problem}: {fix}")
+    return [(key, value) for key, value, _ in found]
+
+
+def check_policy_config(path, policy_cfg, blame: str = "file") -> None:
+    """What :func:`load_policy` builds must be one allow-listed policy: ``policy_cfg`` (the
+    ``policy`` node of ``path``'s config) is a mapping with a ``_target_``, and passes
+    :func:`check_targets`. One-line :class:`CheckpointError` otherwise."""
+    plain = _plain_config(policy_cfg)
+    if not isinstance(plain, Mapping):
+        raise CheckpointError(f"{path}: policy is a {type(plain).__name__}, not a policy config "
+                              f"with a _target_: {_NOT_TO_LOAD}")
+    if "_target_" not in plain:
+        raise CheckpointError(f"{path}: policy._target_ is missing, so nothing says which policy "
+                              f"to build (one of {', '.join(sorted(POLICY_TARGETS))}): "
+                              f"{_NOT_TO_LOAD}")
+    check_targets(plain, path, "policy", blame)
+
+
 def _target_params(target) -> set[str]:
-    """Named constructor arguments of a Hydra ``_target_`` (empty when it cannot be imported)."""
+    """Named constructor arguments of a Hydra ``_target_`` (empty when it cannot be imported).
+
+    Only an allow-listed target is imported (``get_class`` imports whatever module a name
+    says); any other gives no arguments, and loading refuses it anyway."""
     import inspect
 
     from hydra.utils import get_class
 
-    if not isinstance(target, str):
+    if not isinstance(target, str) or target not in POLICY_TARGETS:
         return set()
     try:
         sig = inspect.signature(get_class(target))
@@ -253,28 +414,59 @@ def _target_params(target) -> set[str]:
 def check_policy_overrides(path, policy_cfg, overrides: Mapping[str, Any]) -> None:
     """One-line KeyError when an override is neither a key of the saved policy config (dotted ok)
     nor a constructor argument of its ``_target_`` (a setting added after the checkpoint was
-    written, which then takes its default unless overridden)."""
+    written, which then takes its default unless overridden).
+
+    It reads (and ``OmegaConf.select`` resolves) the overridden keys: give it a config that
+    passed :func:`check_policy_config`, as :func:`load_policy` does. The target is read
+    unresolved and imported only when allow-listed (:func:`_target_params`)."""
     from omegaconf import OmegaConf
 
     cfg = policy_cfg if OmegaConf.is_config(policy_cfg) else OmegaConf.create(policy_cfg)
-    params = _target_params(cfg.get("_target_"))
+    raw = _plain_config(cfg)
+    target = raw.get("_target_") if isinstance(raw, Mapping) else None
+    params = _target_params(target)
     bad = [k for k in overrides
            if OmegaConf.select(cfg, k, default="__missing__") == "__missing__" and k not in params]
     if bad:
         raise KeyError(f"policy override(s) {bad} are not keys of the saved policy config in "
-                       f"{path} nor arguments of {cfg.get('_target_')}; known keys: "
+                       f"{path} nor arguments of {target}; known keys: "
                        f"{', '.join(sorted(set(cfg.keys()) | params))}")
 
 
+# Inference settings that were policy constructor arguments before ``inference=`` (accel) took
+# them over; checkpoints written then still carry them in their policy node.
+LEGACY_INFERENCE_KEYS = ("inference_backend", "inference_dtype")
+
+
+def _legacy_inference(policy_cfg, inference: str) -> str:
+    """Drop the old inference keys from ``policy_cfg`` (in place); an ``auto`` request keeps what
+    they asked for (backend torch -> plain, a half dtype -> that dtype)."""
+    backend = policy_cfg.pop("inference_backend", None)
+    dtype = policy_cfg.pop("inference_dtype", None)
+    if inference != "auto":
+        return inference
+    if backend == "torch":
+        return "plain"
+    if dtype in ("float16", "bfloat16"):
+        return str(dtype)
+    return inference
+
+
 def load_policy(path: str | os.PathLike, device: str | torch.device = "cpu",
-                overrides: Mapping[str, Any] | None = None):
+                overrides: Mapping[str, Any] | None = None, inference: str = "auto"):
     """Rebuild a ready-to-run policy from a checkpoint.
 
     Instantiates the saved config's ``policy`` node (after applying ``overrides`` to it, e.g.
     ``{"num_inference_steps": 16}``), loads the EMA weights when the run kept them (else the
-    trained ones) together with the normalizer they contain, moves it to ``device`` and puts it
-    in eval mode.
+    trained ones) together with the normalizer they contain, moves it to ``device``, puts it
+    in eval mode and prepares its inference for that device (``inference``: auto | plain |
+    float32 | bfloat16 | float16, see ``diffusion_policy.accel``; a mode the CPU cannot run falls
+    back to float32 with one log line). Refuses (:class:`CheckpointError`, one line) a config that
+    names anything but an allow-listed policy (:func:`check_policy_config`) before importing or
+    building anything.
     """
+    from diffusion_policy.accel import check_inference_mode, prepare_inference
+
     from hydra.utils import instantiate
     from omegaconf import OmegaConf
 
@@ -282,37 +474,68 @@ def load_policy(path: str | os.PathLike, device: str | torch.device = "cpu",
     if "policy" not in ckpt.config:
         raise CheckpointError(f"{path} has no 'policy' node in its config; it was not written "
                               f"by the training workspace")
+    # Allow-list before anything reads (OmegaConf.select resolves), imports or instantiates it;
+    # again after the overrides, whose values may carry a _target_ of their own.
+    check_policy_config(path, ckpt.config["policy"])
     policy_cfg = OmegaConf.create(ckpt.config["policy"])
     check_policy_overrides(path, policy_cfg, overrides or {})
     for key, value in (overrides or {}).items():
         OmegaConf.update(policy_cfg, key, value, merge=False)
+    check_policy_config(path, policy_cfg, blame="override")
+    inference = _legacy_inference(policy_cfg, check_inference_mode(inference))
     policy = instantiate(policy_cfg)
     policy.load_state_dict(ckpt.inference_state)
     device = torch.device(device)
     if any(t.device != device for t in list(policy.parameters()) + list(policy.buffers())):
         policy.to(device)
     policy.eval()
+    prepare_inference(policy, inference, device)
     return policy
 
 
+def check_checkpoint_config(path, config: Mapping) -> None:
+    """The whole saved config of ``path``: its ``policy`` node as :func:`load_policy` checks it
+    (when it has one) and every other ``_target_`` against its node's allow-list."""
+    if "policy" in config:
+        check_policy_config(path, config["policy"])
+    check_targets(config, path, where="")
+
+
 def describe(path: str | os.PathLike) -> str:
-    """Human-readable summary of a checkpoint (for ``python -m diffusion_policy.common.checkpoint``)."""
+    """Human-readable summary of a checkpoint (for ``python -m diffusion_policy.common.checkpoint``),
+    ending with every ``_target_`` of its saved config (and any interpolation, which is refused):
+    dotted key, value, allowed or why not."""
     ckpt = read_checkpoint(path)
     st = ckpt.state
+    cfg = ckpt.config
+    node = lambda name: cfg.get(name) if isinstance(cfg.get(name), Mapping) else {}  # noqa: E731
     lines = [f"checkpoint: {ckpt.path}",
              f"step: {st.get('global_step')}  epoch: {st.get('epoch')}",
              f"model tensors: {len(ckpt.model_state)}  ema: {'yes' if ckpt.ema_state else 'no'}",
-             f"policy: {ckpt.config.get('policy', {}).get('_target_')}",
-             f"task: {ckpt.config.get('task', {}).get('name')}"]
+             f"policy: {node('policy').get('_target_')}",
+             f"task: {node('task').get('name')}"]
     if st.get("metrics"):
         lines.append("metrics: " + json.dumps(st["metrics"]))
+    found = find_targets(cfg, where="")
+    lines.append(f"targets ({len(found)}):" if found else "targets: none")
+    for key, value, problem in found:
+        lines.append(f"  {key}: {value!r}  " + ("allowed" if problem is None else f"REFUSED: {problem}"))
     return "\n".join(lines)
 
 
 def main(argv=None) -> None:
+    """``python -m diffusion_policy.common.checkpoint PATH [--config]``.
+
+    Default: a summary of the checkpoint and, always, every ``_target_`` in its saved config
+    with its dotted key and whether it is allowed (there is no separate flag). A file that
+    :func:`load_policy` would refuse, or that names a target off the allow-lists anywhere,
+    prints the same and then exits 1 with the one-line reason. ``--config`` prints the saved
+    config as YAML (data only; nothing is checked or built).
+    """
     import argparse
 
-    p = argparse.ArgumentParser(description="Print what a ChicGrasp checkpoint holds; "
+    p = argparse.ArgumentParser(description="Print what a ChicGrasp checkpoint holds, with every "
+                                            "_target_ in its config and whether it is allowed; "
                                             "--config prints its resolved training config.")
     p.add_argument("path", help="a .ckpt file, e.g. data/outputs/.../checkpoints/latest.ckpt")
     p.add_argument("--config", action="store_true", help="print the saved config as YAML")
@@ -322,6 +545,7 @@ def main(argv=None) -> None:
             print(yaml.safe_dump(read_checkpoint(a.path, with_state=False).config, sort_keys=False))
         else:
             print(describe(a.path))
+            check_checkpoint_config(a.path, read_checkpoint(a.path, with_state=False).config)
     except CheckpointError as e:
         raise SystemExit(f"error: {e}")
 

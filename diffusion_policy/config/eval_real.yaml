@@ -11,6 +11,7 @@ exemplar: chi_1
 n_trials: 10
 device: cpu                   # cpu | cuda | cuda:0 ...
 policy_overrides: {}          # e.g. {num_inference_steps: 16}
+inference: auto               # auto | plain | float32 | bfloat16 | float16: CPU inference (diffusion_policy.accel)
 max_pick_time_s: 30.0
 stable_k: 3                   # both jaws closed this many steps -> scripted rehang
 settle_s: 2.0

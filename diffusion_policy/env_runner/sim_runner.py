@@ -81,6 +81,10 @@ class AgentSpec:
     expert_kwargs: Mapping[str, Any] = field(default_factory=dict)
     # checkpoint kind: keys of the saved policy config replaced at load, e.g. {"n_action_steps": 4}
     policy_overrides: Mapping[str, Any] = field(default_factory=dict)
+    # checkpoint kind, and a policy copied for worker processes: how inference runs there
+    # (diffusion_policy.accel.prepare_inference); a caller's own policy object is left as it is
+    inference: str = "auto"
+    copied: bool = False
 
     @property
     def method_name(self) -> str:
@@ -136,10 +140,15 @@ def build_agent(spec: AgentSpec, cell=None, seed: int | None = None):
     if spec.kind == "checkpoint":
         from diffusion_policy.common.checkpoint import load_policy
 
-        policy = load_policy(spec.path, spec.device, overrides=dict(spec.policy_overrides) or None)
+        policy = load_policy(spec.path, spec.device, overrides=dict(spec.policy_overrides) or None,
+                             inference=spec.inference)
         shape_meta = spec.shape_meta or checkpoint_task_info(spec.path)["shape_meta"]
         return PolicyAgent(policy, shape_meta, spec.device, spec.n_obs_steps)
     if spec.kind == "policy":
+        if spec.copied:  # this worker's own copy: run it the way inference asks
+            from diffusion_policy.accel import prepare_inference
+
+            prepare_inference(spec.policy, spec.inference)
         # device None: wherever the policy's weights are (a training run's EMA model on CUDA)
         return PolicyAgent(spec.policy, spec.shape_meta, spec.device, spec.n_obs_steps)
     raise ValueError(f"unknown agent kind {spec.kind!r}; use scripted, checkpoint, policy or agent")
@@ -175,10 +184,16 @@ def _check_style(style: str | None) -> None:
 def checkpoint_task_info(path: str) -> dict:
     """What a checkpoint was trained with: ``shape_meta`` (policy node, else task node),
     ``n_obs_steps`` and ``cell`` (the task's ``env_runner.cell``, so evaluation uses the same
-    cell settings as the in-training rollouts; empty when the task had none)."""
-    from diffusion_policy.common.checkpoint import read_checkpoint
+    cell settings as the in-training rollouts; empty when the task had none).
 
-    cfg = _plain(read_checkpoint(path, device="cpu", with_state=False).config)
+    A file whose policy node ``load_policy`` would refuse (a ``_target_`` off the allow-list) is
+    refused here already, one line (a ValueError), before any worker starts."""
+    from diffusion_policy.common.checkpoint import check_policy_config, read_checkpoint
+
+    cfg = read_checkpoint(path, device="cpu", with_state=False).config
+    if "policy" in cfg:  # task-only configs still give their shape_meta; the loader checks again
+        check_policy_config(path, cfg["policy"])
+    cfg = _plain(cfg)
     policy, task = cfg.get("policy") or {}, cfg.get("task") or {}
     shape_meta = policy.get("shape_meta") or task.get("shape_meta")
     if not shape_meta:
@@ -191,10 +206,14 @@ def checkpoint_task_info(path: str) -> dict:
 
 
 def check_policy_overrides(path: str, overrides: Mapping[str, Any]) -> None:
-    """Raise one line (ValueError) when an override is not a key of ``path``'s policy config."""
+    """Raise one line (ValueError) when an override is not a key of ``path``'s policy config,
+    or when the file's policy node is refused (``CheckpointError``, a ValueError: checked before
+    the saved ``_target_`` is imported to read its arguments)."""
     from diffusion_policy.common import checkpoint
 
     saved = checkpoint.read_checkpoint(path, device="cpu", with_state=False).config.get("policy") or {}
+    if saved:  # none: the override check below says there is nothing to override
+        checkpoint.check_policy_config(path, saved)
     try:
         checkpoint.check_policy_overrides(path, saved, overrides)
     except KeyError as e:
@@ -483,7 +502,9 @@ class SimRunner:
     ``n_workers`` (0/1 = in process, the cell then persists across ``run`` calls);
     ``n_videos`` (episodes per exemplar saved as MP4 under ``output_dir``, from
     ``video_camera``: any cell camera, default ``frontview``); ``controller``:
-    HybridController options; ``shape_meta``/``n_obs_steps``: the policy's (for the obs
+    HybridController options; ``inference``: how a loaded (or worker-copied) policy runs its
+    inference (``diffusion_policy.accel``: auto | plain | float32 | bfloat16 | float16);
+    ``shape_meta``/``n_obs_steps``: the policy's (for the obs
     conversion) when it does not carry them.
     """
 
@@ -496,7 +517,7 @@ class SimRunner:
                  video_fps: float | None = None, video_camera: str | None = None,
                  video_every: int = 2,
                  n_timelines: int = 2, progress: bool = True,
-                 method_name: str | None = None):
+                 method_name: str | None = None, inference: str = "auto"):
         self.cell_cfg = dict(_plain(cell) or {})
         self.exemplars = [str(e) for e in (exemplars or DEFAULT_EXEMPLARS)]
         if not self.exemplars:
@@ -519,6 +540,9 @@ class SimRunner:
         self.n_timelines = int(n_timelines)
         self.progress = bool(progress)
         self.method_name = method_name
+        from diffusion_policy.accel import check_inference_mode
+
+        self.inference = check_inference_mode(inference)
         self._n_runs = 0
         self._local: tuple[Any, EpisodeWorker] | None = None  # (cell config key, worker)
 
@@ -564,11 +588,11 @@ class SimRunner:
                     raise FileNotFoundError(f"checkpoint {s} does not exist; pass a checkpoint "
                                             "file written by train.py or --policy scripted")
                 spec = AgentSpec("checkpoint", path=s, device=self.device,
-                                 policy_overrides=dict(policy_overrides or {}))
+                                 policy_overrides=dict(policy_overrides or {}), inference=self.inference)
                 if policy_overrides:
                     check_policy_overrides(s, policy_overrides)
         else:
-            spec = AgentSpec("policy", policy=policy, device=None)
+            spec = AgentSpec("policy", policy=policy, device=None, inference=self.inference)
         if policy_overrides and spec.kind != "checkpoint":
             raise ValueError("policy overrides apply to checkpoints only (they are keys of the "
                              "saved policy config)")
@@ -589,6 +613,7 @@ class SimRunner:
             agent = copy.copy(agent)
             agent.policy = copy.deepcopy(agent.policy).to("cpu")
             agent.device = "cpu"
+            agent.copied = True
         return WorkerSpec(agent=agent, cell_cfg=self.cell_config_for(agent),
                           cell_factory=self.cell_factory, controller_cfg=self.controller_cfg,
                           video_fps=self.video_fps, video_camera=self.video_camera)

@@ -113,6 +113,7 @@ def default_output_dir(name: str) -> Path:
 def main(argv=None) -> int:
     args = parse_args(argv)
     os.environ.setdefault("MUJOCO_GL", "egl")
+    from diffusion_policy.accel import isa
     from diffusion_policy.common import eval_report
     from diffusion_policy.env_runner.sim_runner import SimRunner
 
@@ -185,7 +186,8 @@ def main(argv=None) -> int:
     metadata = dict(
         command=" ".join(["eval_sim.py"] + list(sys.argv[1:] if argv is None else argv)),
         checkpoint=args.checkpoint, policy=args.policy, method=name, exemplars=args.exemplars,
-        policy_overrides=args.policy_overrides, inference=args.inference, n_per_exemplar=args.n, seed=args.seed, workers=args.workers, device=device,
+        policy_overrides=args.policy_overrides, inference=args.inference, machine=isa.cpu_summary(),
+        n_per_exemplar=args.n, seed=args.seed, workers=args.workers, device=device,
         cell=runner.cell_config_for(agent), wall_time_s=wall, interrupted=res["interrupted"],
         finished_at=_dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
         videos=[os.path.relpath(v, out) for v in res["videos"]])
