@@ -53,8 +53,9 @@ def test_sketch_drives_pins_under_host_shim(tmp_path):
 
 
 @pytest.mark.skipif(ARM_GXX is None,
-                    reason="arm-none-eabi-g++ not installed (apt-get install gcc-arm-none-eabi "
-                           "libstdc++-arm-none-eabi-newlib)")
+                    reason="arm-none-eabi-g++ not installed (scripts/install_system_deps.sh "
+                           "installs it: apt-get install gcc-arm-none-eabi "
+                           "libnewlib-arm-none-eabi)")
 def test_protocol_compiles_for_cortex_m4(tmp_path):
     flags = ["-mcpu=cortex-m4", "-mthumb", "-mfloat-abi=hard", "-mfpu=fpv4-sp-d16",
              "-std=gnu++17", "-Os", "-fno-exceptions", "-fno-rtti", "-Wall", "-Wextra", "-Werror"]

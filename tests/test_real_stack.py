@@ -365,10 +365,21 @@ def test_sim_cell_executes_timestamped_targets_and_drops_stale_ones(sim_cell):
 def test_jaw_commands_reach_the_sim_gripper_through_the_fake_board(sim_cell):
     obs = sim_cell.reset(seed=5)
     p = obs["robot_eef_pos"][-1]
+    before = sim_cell.get_obs()["eye_in_hand_rgb"][-1].astype(int)
+
+    def pixels_changed():
+        return int((np.abs(sim_cell.get_obs()["eye_in_hand_rgb"][-1].astype(int) - before)
+                    > 10).sum())
+
     sim_cell.exec_actions(np.array([[*p, 1, 0]]), [sim_cell.now() + 0.1])
-    # ~0.3 s on an idle machine; generous for a loaded one (the board and the sim are processes)
+    # the board acknowledged the command: ~0.3 s on an idle machine; generous for a loaded one
+    # (the board and the sim are processes)
     assert _wait_for(lambda: sim_cell.get_obs()["jaw_state"][-1].tolist() == [1, 0], 10.0)
-    assert sim_cell.sim.info()["max_legs_clamped"] >= 0  # the sim is alive and scoring
+    # and its valve output drives the sim gripper: the eye-in-hand camera sees the left jaw
+    # close (~650 of its 64 x 64 pixels change; with the jaws still, under 100 do)
+    assert _wait_for(lambda: pixels_changed() > 300, 10.0), pixels_changed()
+    info = sim_cell.sim.info()  # the sim scores it: a jaw closed on air clamps no leg
+    assert info["max_legs_clamped"] == 0 and info["failure_reason"] == "missed_leg"
 
 
 def test_serial_link_lost_mid_episode_flags_it_and_trips_the_board_watchdog(sim_cell):
@@ -378,16 +389,17 @@ def test_serial_link_lost_mid_episode_flags_it_and_trips_the_board_watchdog(sim_
     p = obs["robot_eef_pos"][-1]
     sim_cell.exec_actions(np.array([[*p, 1, 1]]), [sim_cell.now() + 0.1])
     assert _wait_for(lambda: sim_cell.get_obs()["jaw_state"][-1].tolist() == [1, 1], 3.0)
-    before = sim_cell.get_obs()
+    trips_before = sim_cell.jaws.state().trips
     sim_cell.sim.pull_jaw_cable()
     assert _wait_for(lambda: FAULT_SERIAL_LINK in sim_cell.faults(), 5.0)
     info = sim_cell.info()
     assert info["flagged"] and FAULT_SERIAL_LINK in info["faults"]
-    # the board's watchdog took over with its safe state (HOLD: valves stay closed), and the
-    # observations recorded before the fault are what they were
-    assert before["jaw_state"][-1].tolist() == [1, 1]
     sim_cell.sim.plug_jaw_cable()
     assert _wait_for(lambda: sim_cell.jaws.state().link_ok, 5.0)
+    # read back from the board after the event: its watchdog tripped once while the link was
+    # down and took its safe state (HOLD: the valves stayed closed)
+    st = sim_cell.jaws.state()
+    assert (st.mode, st.trips, st.jaws) == ("SAFE", trips_before + 1, (1, 1)), st
 
 
 def test_camera_stall_flags_the_episode(sim_cell):
@@ -629,8 +641,7 @@ def test_eval_real_protective_stop_aborts_the_trial_and_logs_it(tmp_path, sim_ce
 
     from omegaconf import OmegaConf
 
-    sys.path.insert(0, str(REPO))
-    import eval_real
+    from diffusion_policy.scripts import eval_real
     from diffusion_policy.common.eval_report import read_jsonl
     from diffusion_policy.control.hybrid import HybridController
     from diffusion_policy.env.real.keyboard import ScriptedKeys
@@ -745,8 +756,7 @@ def test_demo_recording_flags_the_episode_when_the_jaw_link_is_lost_and_keeps_ea
 
     from omegaconf import OmegaConf
 
-    sys.path.insert(0, str(REPO))
-    import demo_real
+    from diffusion_policy.scripts import demo_real
     from diffusion_policy.common.replay_buffer import ReplayBuffer
     from diffusion_policy.env.real.keyboard import ScriptedKeys
     from diffusion_policy.env.real.real_cell import FAULT_SERIAL_LINK

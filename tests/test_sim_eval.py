@@ -49,7 +49,11 @@ def paper_rows():
 # Table I and the report (pure)
 # ----------------------------------------------------------------------------------------------
 
-def test_table_i_reproduces_paper_numbers():
+def test_table_i_totals_rates_times_and_reasons_per_exemplar_and_in_every_format():
+    """Aggregation and formatting of Table I on hand-made rows (laid out with the paper's
+    counts): per-exemplar and Total counts, rates, mean times, failure reasons, row order, and
+    the text/markdown/LaTeX renderings. It checks eval_report, not that anything reproduces the
+    paper."""
     summary = eval_report.summarize(paper_rows())
     by = {(s["method"], s["exemplar"]): s for s in summary}
     total = by[("Diffusion Policy", "Total")]
@@ -402,9 +406,12 @@ def test_eval_sim_scripted_real_cell_writes_report(tmp_path):
                  "success_failure.png", "failure_reasons.png", "jaw_timeline.png"):
         assert (out_dir / name).is_file(), name
     res = json.loads((out_dir / "results.json").read_text())
-    assert [e["exemplar"] for e in res["episodes"]] == ["chi_1", "chi_3"]
+    # the scripted expert picks and hangs both birds of these seeds (first eval seed of each)
+    assert [(e["exemplar"], e["seed"], e["success"], e["failure_reason"])
+            for e in res["episodes"]] == [("chi_1", 100000, True, None), ("chi_3", 100000, True, None)]
     total = [s for s in res["summary"] if s["exemplar"] == "Total"][0]
-    assert total["total"] == 2 and total["successful"] + total["failed"] == 2
+    assert (total["successful"], total["failed"], total["total"]) == (2, 0, 2)
+    assert total["success_rate"] == 1.0 and "no failed episodes" in proc.stdout
     videos = sorted((out_dir / "videos").glob("*.mp4"))
     assert [v.name for v in videos] == ["chi_1_ep000_seed100000.mp4", "chi_3_ep000_seed100000.mp4"]
     import imageio.v2 as imageio
@@ -490,7 +497,10 @@ def test_eval_sim_checkpoint_loads_in_workers(tmp_path):
                        shape_meta=shape_meta, n_obs_steps=2, controller={"max_pick_time_s": 0.5})
     before = {k: v.clone() for k, v in policy.state_dict().items()}
     metrics = runner.run(policy)
-    assert metrics["test/n_episodes"] == 2 and 0.0 <= metrics["test/success_rate"] <= 1.0
+    # 5 pick steps of at most 6 cm cannot bring the TCP from home down to the legs (~0.5 m):
+    # the untrained policy fails both episodes, and every failure is counted under its reason
+    assert metrics["test/n_episodes"] == 2 and metrics["test/success_rate"] == 0.0
+    assert sum(v for k, v in metrics.items() if k.startswith("test/failures/")) == 2
     assert set(metrics) >= {"test/success_rate/chi_1", "test/success_rate/chi_2",
                             "test/mean_pick_time_s"}
     assert all(torch.equal(before[k], v) for k, v in policy.state_dict().items())
@@ -647,3 +657,28 @@ def test_eval_sim_image_checkpoint_on_the_real_cell(tmp_path):
     (episode,) = res["episodes"]
     assert episode["n_pick_steps"] == 5 and episode["failure_reason"] in ("timeout",
                                                                           "unstable_physics")
+
+
+def test_runner_prepares_its_own_copy_of_a_policy_and_leaves_the_callers_alone():
+    """A policy object handed to SimRunner (training's EMA model) runs from a copy prepared for
+    inference (oneDNN-packed on a CPU, as a loaded checkpoint does); the caller's object keeps
+    its plain modules, so the model being trained is never changed by a rollout."""
+    from diffusion_policy.accel.packed_conv import num_packed
+    from diffusion_policy.env_runner.sim_runner import SimRunner, build_agent
+    from diffusion_policy.policy.diffusion_unet import DiffusionUnetPolicy
+
+    meta = {"obs": {"left_rgb": {"shape": [3, 64, 64], "type": "rgb"},
+                    "robot_joint_pos": {"shape": [6], "type": "low_dim"}}, "action": {"shape": [5]}}
+    policy = DiffusionUnetPolicy(meta, horizon=8, n_obs_steps=2, n_action_steps=4, down_dims=[16, 32],
+                                 diffusion_step_embed_dim=16, crop_shape=[56, 56])
+    for n_workers, inference, runs in ((1, "auto", "float32"), (2, "auto", "float32"), (1, "plain", "plain")):
+        runner = SimRunner(cell={}, exemplars=["chi_1"], n_workers=n_workers, progress=False, inference=inference,
+                           shape_meta=meta, n_obs_steps=2)
+        spec = runner._worker_spec(runner.agent_spec(policy), for_processes=n_workers > 1).agent
+        assert spec.copied and spec.policy is not policy
+        agent = build_agent(spec)
+        assert agent.policy.inference_runs == runs
+        assert (num_packed(agent.policy) > 0) == (runs != "plain")
+    assert num_packed(policy) == 0 and not hasattr(policy, "inference_runs")
+    with pytest.raises(ValueError, match="inference='fp8'"):
+        SimRunner(cell={}, inference="fp8")

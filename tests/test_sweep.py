@@ -77,10 +77,14 @@ TINY_EVAL = ["task.env_runner.exemplars=[chi_1]", "task.env_runner.n_episodes_pe
              "+task.env_runner.controller={max_pick_time_s:2.0}"]
 
 
+# ~80 s on 2 cores (two submitit jobs, each training then rolling out in the sim cell): `make
+# test-all` only. The default run keeps its parts: the Hydra multirun into per-seed run dirs
+# (test_training), the launcher configs composing and the aggregator on its own (below).
+@pytest.mark.slow
 def test_submitit_local_sweep_then_aggregate(tmp_path):
-    # the rollout evaluation needs the task's env_runner (the simulated cell); where a tree has
-    # none yet, the sweep still trains and aggregates its validation metric
-    evaluates = composed("sweep_ablation").task.get("env_runner") is not None
+    # every sweep run ends with a rollout evaluation in the simulated cell: the task's env_runner
+    runner = composed("sweep_ablation").task.get("env_runner")
+    assert runner is not None and runner._target_.endswith(".SimRunner"), runner
     store = make_store(tmp_path / "lowdim.zarr", image=False)
     sweep_dir = tmp_path / "sweep"
     # COMMON turns rollouts off for the training tests; the sweep's own end-of-run rollout is
@@ -91,7 +95,7 @@ def test_submitit_local_sweep_then_aggregate(tmp_path):
            "task.dataset.max_train_episodes=4", "training.seed=0,1",
            f"hydra.sweep.dir={sweep_dir}", f"task.dataset_path={store}", *common,
            *SMALL["lstm_gmm"], "training.num_epochs=1", "training.max_train_steps=2",
-           *(TINY_EVAL if evaluates else [])]
+           *TINY_EVAL]
     proc = subprocess.run(cmd, cwd=REPO, env={**ENV, "MUJOCO_GL": "egl"}, capture_output=True,
                           text=True, timeout=300)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-5000:]
@@ -105,14 +109,13 @@ def test_submitit_local_sweep_then_aggregate(tmp_path):
         assert cfg["task"]["dataset"]["max_train_episodes"] == 4
         last = json.loads((run / "summary.json").read_text())["last_metrics"]
         seeds.append(cfg["training"]["seed"])
-        if evaluates:
-            assert last["test/n_episodes"] == 1  # the run ended with its rollout evaluation
-            rates.append(last["test/success_rate"])
+        assert last["test/n_episodes"] == 1  # the run ended with its rollout evaluation
+        assert last["test/success_rate"] in (0.0, 1.0)  # the rate of that one episode
+        rates.append(last["test/success_rate"])
         val_losses.append(last["val_loss"])
     assert sorted(seeds) == [0, 1]
 
-    metrics = [("test/success_rate", rates)] if evaluates else []
-    for metric, values in metrics + [("val_loss", val_losses)]:
+    for metric, values in [("test/success_rate", rates), ("val_loss", val_losses)]:
         args = [sys.executable, "-m", "diffusion_policy.scripts.aggregate_runs", str(sweep_dir)]
         if metric != aggregate_runs.DEFAULT_METRIC:
             args += ["--metric", metric]

@@ -343,15 +343,47 @@ def test_optimizer_and_rng_state_round_trip_without_pickle():
         flatten_state({"f": object()}, "state/", {})
 
 
+@pytest.mark.parametrize("available", [True, False])
+def test_fused_adamw_choice_follows_what_the_device_has(available, monkeypatch):
+    """optimizer.fused: auto takes the fused kernel exactly where the device has it, true demands
+    it, false keeps PyTorch's default (None), anything else is refused by name."""
+    from diffusion_policy.workspace import train_workspace
+
+    seen = []
+
+    def has_kernel(device):
+        seen.append(device)
+        return available
+
+    monkeypatch.setattr(train_workspace, "fused_adamw_available", has_kernel)
+    dev = torch.device("cpu")
+    assert use_fused_adamw("auto", dev) is (True if available else None)
+    assert use_fused_adamw("AUTO", dev) is (True if available else None)
+    assert seen == [dev, dev]  # asked about the device it was given
+    assert use_fused_adamw(False, dev) is None
+    if available:
+        assert use_fused_adamw(True, dev) is True
+    else:
+        with pytest.raises(TrainingConfigError, match="optimizer.fused=true but this torch has no "
+                                                      "fused AdamW for cpu"):
+            use_fused_adamw(True, dev)
+    for bad in ("yes", 1, None):
+        with pytest.raises(TrainingConfigError, match="optimizer.fused is"):
+            use_fused_adamw(bad, dev)
+
+
 def test_fused_adamw_makes_the_loop_update_and_resumes_exactly():
+    from diffusion_policy.workspace.train_workspace import fused_adamw_available
+
     torch.manual_seed(0)
     cpu = torch.device("cpu")
-    assert use_fused_adamw("auto", cpu) is True  # this torch has the CPU kernel
+    if not fused_adamw_available(cpu):
+        pytest.skip(f"torch {torch.__version__} has no fused AdamW kernel for the CPU")
     loop, fused = torch.nn.Linear(64, 32), torch.nn.Linear(64, 32)
     fused.load_state_dict(loop.state_dict())
     kw = dict(lr=1e-2, betas=(0.95, 0.999), eps=1e-8, weight_decay=1e-6)
     opt_loop = torch.optim.AdamW(loop.parameters(), **kw)
-    opt_fused = torch.optim.AdamW(fused.parameters(), **kw, fused=use_fused_adamw("auto", cpu))
+    opt_fused = torch.optim.AdamW(fused.parameters(), **kw, fused=True)
     x = torch.randn(16, 64)
 
     def step(model, opt):
@@ -373,9 +405,6 @@ def test_fused_adamw_makes_the_loop_update_and_resumes_exactly():
     step(resumed_model, resumed)
     for a, b in zip(fused.parameters(), resumed_model.parameters()):
         assert torch.equal(a, b)
-    assert use_fused_adamw(False, cpu) is None
-    with pytest.raises(TrainingConfigError, match="optimizer.fused"):
-        use_fused_adamw("yes", cpu)
 
 
 def test_topk_keeps_the_best_k_and_reports_evictions():

@@ -146,6 +146,9 @@ class HybridController:
         cell.wait_until(cell.now() + cfg.settle_s)
         self._log_applied(cell.get_obs(), applied)
         info = cell.info()
+        if info.get("success") and info.get("failure_reason") is not None:
+            raise RuntimeError(f"cell {type(cell).__name__} reported success=True with failure_reason="
+                               f"{info['failure_reason']!r}: a bug in the cell, not an episode result")
         if fired:
             success, reason = bool(info.get("success")), info.get("failure_reason")
         else:
