@@ -659,10 +659,10 @@ def test_eval_sim_image_checkpoint_on_the_real_cell(tmp_path):
                                                                           "unstable_physics")
 
 
-def test_runner_prepares_its_own_copy_of_a_policy_and_leaves_the_callers_alone():
-    """A policy object handed to SimRunner (training's EMA model) runs from a copy prepared for
-    inference (oneDNN-packed on a CPU, as a loaded checkpoint does); the caller's object keeps
-    its plain modules, so the model being trained is never changed by a rollout."""
+def test_runner_prepares_its_workers_copies_of_a_policy_and_leaves_the_callers_alone():
+    """A policy object handed to SimRunner (training's EMA model) runs in worker processes from a
+    copy prepared for inference (oneDNN-packed on a CPU, as a loaded checkpoint is); in this
+    process it is the caller's own object, run as the caller prepared it and never changed."""
     from diffusion_policy.accel.packed_conv import num_packed
     from diffusion_policy.env_runner.sim_runner import SimRunner, build_agent
     from diffusion_policy.policy.diffusion_unet import DiffusionUnetPolicy
@@ -671,12 +671,15 @@ def test_runner_prepares_its_own_copy_of_a_policy_and_leaves_the_callers_alone()
                     "robot_joint_pos": {"shape": [6], "type": "low_dim"}}, "action": {"shape": [5]}}
     policy = DiffusionUnetPolicy(meta, horizon=8, n_obs_steps=2, n_action_steps=4, down_dims=[16, 32],
                                  diffusion_step_embed_dim=16, crop_shape=[56, 56])
-    for n_workers, inference, runs in ((1, "auto", "float32"), (2, "auto", "float32"), (1, "plain", "plain")):
+    for n_workers, inference, runs in ((2, "auto", "float32"), (2, "plain", "plain"), (1, "auto", None)):
         runner = SimRunner(cell={}, exemplars=["chi_1"], n_workers=n_workers, progress=False, inference=inference,
                            shape_meta=meta, n_obs_steps=2)
         spec = runner._worker_spec(runner.agent_spec(policy), for_processes=n_workers > 1).agent
-        assert spec.copied and spec.policy is not policy
         agent = build_agent(spec)
+        if runs is None:
+            assert not spec.copied and agent.policy is policy
+            continue
+        assert spec.copied and agent.policy is not policy
         assert agent.policy.inference_runs == runs
         assert (num_packed(agent.policy) > 0) == (runs != "plain")
     assert num_packed(policy) == 0 and not hasattr(policy, "inference_runs")

@@ -81,9 +81,9 @@ class AgentSpec:
     expert_kwargs: Mapping[str, Any] = field(default_factory=dict)
     # checkpoint kind: keys of the saved policy config replaced at load, e.g. {"n_action_steps": 4}
     policy_overrides: Mapping[str, Any] = field(default_factory=dict)
-    # checkpoint kind, and a policy copied for the workers (a CPU policy is copied in-process
-    # too): how inference runs there (diffusion_policy.accel.prepare_inference); the caller's own
-    # policy object is never changed
+    # checkpoint kind, and a policy copied for worker processes: how inference runs there
+    # (diffusion_policy.accel.prepare_inference); a policy run in this process is the caller's
+    # own object and runs as the caller prepared it (never changed here)
     inference: str = "auto"
     copied: bool = False
 
@@ -219,13 +219,6 @@ def check_policy_overrides(path: str, overrides: Mapping[str, Any]) -> None:
         checkpoint.check_policy_overrides(path, saved, overrides)
     except KeyError as e:
         raise ValueError(e.args[0]) from None
-
-
-def _on_cpu(policy) -> bool:
-    try:
-        return next(policy.parameters()).device.type == "cpu"
-    except (AttributeError, StopIteration):
-        return False
 
 
 def _plain(x):
@@ -621,11 +614,6 @@ class SimRunner:
             agent = copy.copy(agent)
             agent.policy = copy.deepcopy(agent.policy).to("cpu")
             agent.device = "cpu"
-            agent.copied = True
-        elif agent.kind == "policy" and _on_cpu(agent.policy):
-            # in this process: an inference copy (packed for oneDNN), the caller's stays as it is
-            agent = copy.copy(agent)
-            agent.policy = copy.deepcopy(agent.policy)
             agent.copied = True
         return WorkerSpec(agent=agent, cell_cfg=self.cell_config_for(agent),
                           cell_factory=self.cell_factory, controller_cfg=self.controller_cfg,

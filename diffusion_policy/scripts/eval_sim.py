@@ -104,6 +104,18 @@ def parse_args(argv=None) -> argparse.Namespace:
     return args
 
 
+def source_commit() -> str | None:
+    """The git commit of the code that ran (None outside a checkout, e.g. from a wheel)."""
+    import subprocess
+
+    try:
+        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=Path(__file__).resolve().parent,
+                             capture_output=True, text=True, timeout=10)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return out.stdout.strip() or None if out.returncode == 0 else None
+
+
 def default_output_dir(name: str) -> Path:
     stamp = _dt.datetime.now().strftime("%Y.%m.%d_%H.%M.%S")
     safe = re.sub(r"[^A-Za-z0-9_.-]+", "_", name)
@@ -187,6 +199,7 @@ def main(argv=None) -> int:
         command=" ".join(["eval_sim.py"] + list(sys.argv[1:] if argv is None else argv)),
         checkpoint=args.checkpoint, policy=args.policy, method=name, exemplars=args.exemplars,
         policy_overrides=args.policy_overrides, inference=args.inference, machine=isa.cpu_summary(),
+        commit=source_commit(),
         n_per_exemplar=args.n, seed=args.seed, workers=args.workers, device=device,
         cell=runner.cell_config_for(agent), wall_time_s=wall, interrupted=res["interrupted"],
         finished_at=_dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
