@@ -477,14 +477,18 @@ def test_diffusion_onednn_packed_path_equals_reference_and_never_serves_stale_we
     assert set(policy.state_dict()) == set(fresh.state_dict())  # packing adds nothing to checkpoints
 
 
-@pytest.mark.parametrize("dtype", HALF_DTYPES)
-def test_diffusion_half_precision_inference_is_opt_in_and_close(dtype):
+def packed_policy_and_obs():
+    """An untrained packed policy with a fitted normalizer, in eval mode, and an observation."""
     torch.manual_seed(0)
     batch = synthetic_batch(PACKED_META, batch_size=2)
     policy = packed_diffusion()
     policy.set_normalizer(fit_normalizer(batch, PACKED_META))
-    policy.eval()
-    obs = obs_window(batch, 2)
+    return policy.eval(), obs_window(batch, 2)
+
+
+@pytest.mark.parametrize("dtype", HALF_DTYPES)
+def test_diffusion_half_precision_inference_is_opt_in_and_close(dtype):
+    policy, obs = packed_policy_and_obs()
     ref = plain_copy_predict(policy, obs, 5)
     assert prepare_inference(policy, dtype) == dtype
     half = predict(policy, obs, 5)
@@ -496,12 +500,7 @@ def test_diffusion_half_precision_inference_is_opt_in_and_close(dtype):
     reason="this CPU runs every half-width mode natively; the fallback is tested where it does not "
            "(or with CHICGRASP_FORCE_FP32=1)"))])
 def test_half_precision_the_cpu_lacks_falls_back_to_float32_with_one_line(dtype, caplog):
-    torch.manual_seed(0)
-    batch = synthetic_batch(PACKED_META, batch_size=2)
-    policy = packed_diffusion()
-    policy.set_normalizer(fit_normalizer(batch, PACKED_META))
-    policy.eval()
-    obs = obs_window(batch, 2)
+    policy, obs = packed_policy_and_obs()
     want = predict(policy, obs, 6)
     isa.fallback.cache_clear()
     with caplog.at_level("WARNING", logger="chicgrasp.accel"):
