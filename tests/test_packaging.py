@@ -3,6 +3,7 @@ the console scripts run, and a one-episode scripted evaluation completes from a 
 from __future__ import annotations
 
 import os
+import shutil
 import subprocess
 import sys
 import zipfile
@@ -18,9 +19,13 @@ def wheel_install(tmp_path_factory):
     """The repo built as a wheel (no build isolation: nothing downloaded) and installed, without
     its dependencies (they are this environment's), into a folder of its own."""
     root = tmp_path_factory.mktemp("wheel")
-    dist, target = root / "dist", root / "site"
+    dist, target, src = root / "dist", root / "site", root / "src"
+    # build from a copy: setuptools leaves build/ and *.egg-info/ in the source folder, and a stale
+    # build/lib would carry modules the repo no longer has into the next wheel
+    shutil.copytree(REPO, src, symlinks=True, ignore=shutil.ignore_patterns(
+        ".git", ".venv", "data", "build", "*.egg-info", "__pycache__", ".pytest_cache", "wandb"))
     build = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation",
-                            "-q", "-w", str(dist), str(REPO)], capture_output=True, text=True, timeout=600)
+                            "-q", "-w", str(dist), str(src)], capture_output=True, text=True, timeout=600)
     assert build.returncode == 0, build.stderr[-3000:]
     (whl,) = dist.glob("chicgrasp-*.whl")
     inst = subprocess.run([sys.executable, "-m", "pip", "install", "--no-deps", "--no-index", "-q",

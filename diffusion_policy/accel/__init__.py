@@ -32,7 +32,6 @@ from diffusion_policy.accel import isa
 from diffusion_policy.accel.packed_conv import num_packed, pack_convs, packed_dtype, unpack_convs
 
 INFERENCE_MODES = ("auto", "plain", "float32", "bfloat16", "float16")
-GEMM_GRAD_CHOICES = ("auto", True, False)
 
 
 def check_inference_mode(mode) -> str:

@@ -441,8 +441,7 @@ LEGACY_INFERENCE_KEYS = ("inference_backend", "inference_dtype")
 def _legacy_inference(policy_cfg, inference: str) -> str:
     """Drop the old inference keys from ``policy_cfg`` (in place); an ``auto`` request keeps what
     they asked for (backend torch -> plain, a half dtype -> that dtype)."""
-    backend = policy_cfg.pop("inference_backend", None)
-    dtype = policy_cfg.pop("inference_dtype", None)
+    backend, dtype = (policy_cfg.pop(k, None) for k in LEGACY_INFERENCE_KEYS)
     if inference != "auto":
         return inference
     if backend == "torch":
