@@ -50,6 +50,7 @@ from diffusion_policy.model.diffusion.ema import EMAModel  # noqa: E402
 from diffusion_policy.policy.diffusion_unet import DiffusionUnetPolicy  # noqa: E402
 from diffusion_policy.policy.ibc_dfo import IbcDfoPolicy  # noqa: E402
 from diffusion_policy.policy.lstm_gmm import LstmGmmPolicy  # noqa: E402
+from diffusion_policy.workspace.train_workspace import fused_adamw_available  # noqa: E402
 
 LOW_DIM = {"robot_joint_pos": {"shape": [6], "type": "low_dim"}, "jaw_state": {"shape": [2], "type": "low_dim"}}
 SETTINGS = {
@@ -310,26 +311,18 @@ class ReferenceEMA:
         e.optimization_step += 1
 
 
-def fused_available(device) -> bool:
-    try:
-        torch.optim.AdamW([torch.zeros(1, device=device, requires_grad=True)], fused=True)
-        return True
-    except (RuntimeError, TypeError):
-        return False
-
-
 def bench_training(name, spec, args, device, out_rows):
     cls, kwargs, horizon, n_obs = spec
     meta = kwargs["shape_meta"]
     bs = args.train_batch
     batch = synthetic_batch(meta, bs, horizon, device)
     batch["obs"] = {k: v[:, :max(n_obs, 1)].contiguous() for k, v in batch["obs"].items()}
-    fused = fused_available(device)
+    fused = fused_adamw_available(device)
     variants = {"eager": dict(policy={}, fused=False, ema="reference", convs="native"),
                 "fused": dict(policy={}, fused=fused, ema="foreach", convs="native"),
                 "optimized": dict(policy={}, fused=fused, ema="foreach", convs="gemm")}
     if args.bf16:
-        native_bf16, why = (isa.cpu_autocast_supported("bfloat16") if torch.device(device).type == "cpu"
+        native_bf16, why = (isa.onednn_supports("bfloat16") if torch.device(device).type == "cpu"
                             else (True, ""))
         if native_bf16:
             variants["optimized_bf16"] = dict(policy=dict(encoder_autocast="bfloat16", channels_last=True),

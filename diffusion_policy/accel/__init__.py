@@ -59,14 +59,15 @@ def resolve_inference_mode(mode: str, device: torch.device | str) -> tuple[str, 
 
 
 def _encoder_autocast_fallback(policy: nn.Module, device: torch.device) -> None:
-    """A CPU that has no native bfloat16/float16 kernels emulates autocast, slower than float32."""
+    """A CPU that has no native bfloat16/float16 kernels emulates autocast, slower than float32
+    (autocast's CPU kernels are oneDNN's: the same capability as the packed convolutions)."""
     if device.type != "cpu":
         return
     for m in policy.modules():
         dtype = getattr(m, "autocast_dtype", None)
         if isinstance(dtype, torch.dtype) and dtype != torch.float32:
             name = str(dtype).removeprefix("torch.")
-            ok, why = isa.cpu_autocast_supported(name)
+            ok, why = isa.onednn_supports(name)
             if not ok:
                 isa.fallback(f"encoder_autocast={name}", "float32", why)
                 m.autocast_dtype = None

@@ -116,12 +116,6 @@ def onednn_supports(dtype_name: str) -> tuple[bool, str]:
     return True, ""
 
 
-def cpu_autocast_supported(dtype_name: str) -> tuple[bool, str]:
-    """Whether CPU autocast at ``dtype_name`` runs native kernels here (else it is emulated, slower
-    than float32): the same oneDNN capability as the packed convolutions."""
-    return onednn_supports(dtype_name)
-
-
 @functools.lru_cache(maxsize=None)
 def fallback(asked: str, runs: str, why: str) -> None:
     """Say once per process that ``asked`` was asked, ``runs`` runs instead, and why."""

@@ -22,6 +22,7 @@ from pathlib import Path
 def parse_args(argv=None) -> argparse.Namespace:
     from diffusion_policy.env.base import RGB_KEYS
     from diffusion_policy.env_runner.sim_runner import DEFAULT_EVAL_SEED, DEFAULT_EXEMPLARS
+    from diffusion_policy.scripts import check_episode_args
 
     p = argparse.ArgumentParser(
         description="Evaluate a policy in the simulated ChicGrasp cell and print the paper's "
@@ -66,17 +67,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--cell-factory", default=None, help=argparse.SUPPRESS)
     args = p.parse_args(argv)
-    if args.n < 1:
-        p.error("--n must be at least 1")
-    args.exemplars = [e.strip() for e in args.exemplars.split(",") if e.strip()]
-    if not args.exemplars:
-        p.error("--exemplars is empty; give e.g. chi_1,chi_2,chi_3")
-    if args.cameras is not None:
-        cams = [c.strip() for c in args.cameras.split(",") if c.strip()]
-        args.cameras = [] if cams in ([], ["none"]) else cams
-        bad = [c for c in args.cameras if c not in RGB_KEYS]
-        if bad:
-            p.error(f"--cameras: unknown camera(s) {bad}; choose from {', '.join(RGB_KEYS)}")
+    check_episode_args(p, args)
     overrides = {}
     for item in args.policy_overrides:
         key, eq, value = item.partition("=")

@@ -21,6 +21,7 @@ from typing import Iterator, Sequence
 
 import numpy as np
 
+from diffusion_policy.scripts import check_episode_args
 from diffusion_policy.env.base import RGB_KEYS
 from diffusion_policy.env_runner.sim_runner import (DEFAULT_CELL_FACTORY, DEFAULT_EXEMPLARS,
                                                     AgentSpec, EpisodePool, EpisodeTask,
@@ -215,16 +216,7 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p.add_argument("--cell-factory", default=DEFAULT_CELL_FACTORY, help=argparse.SUPPRESS)
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     args = p.parse_args(argv)
-    if args.n < 1:
-        p.error("--n must be at least 1")
-    args.exemplars = [e.strip() for e in args.exemplars.split(",") if e.strip()]
-    if not args.exemplars:
-        p.error("--exemplars is empty; give e.g. chi_1,chi_2,chi_3")
-    cams = [c.strip() for c in args.cameras.split(",") if c.strip()]
-    args.cameras = [] if cams in ([], ["none"]) else cams
-    unknown = [c for c in args.cameras if c not in RGB_KEYS]
-    if unknown:
-        p.error(f"--cameras: unknown camera(s) {unknown}; choose from {', '.join(RGB_KEYS)}")
+    check_episode_args(p, args)
     if args.image_size < 8:
         p.error("--image-size must be at least 8")
     return args

@@ -347,9 +347,11 @@ class TrainWorkspace:
         policy.set_normalizer(normalizer)
         policy = move_to(policy, self.device)
         try:
-            prepare_training(policy, self.device, self.cfg.training.get("gemm_conv_grad", "auto"))
+            applied = prepare_training(policy, self.device, self.cfg.training.get("gemm_conv_grad", "auto"))
         except ValueError as e:
             raise TrainingConfigError(str(e)) from None
+        if applied:
+            self.print(f"{self.device} speed-ups: {', '.join(sorted(applied))}")
         return policy
 
     def build_ema(self, policy) -> EMAModel | None:
