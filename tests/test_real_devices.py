@@ -329,10 +329,16 @@ def test_find_port_matches_usb_ids(monkeypatch):
 
 class FakeHid:
     """Stands in for an easyhid device under the real pyspacemouse ``SpaceMouseDevice``: hands out
-    queued HID input reports (SpaceMouse Compact layout), or nothing (non-blocking read)."""
+    queued raw HID input reports (SpaceMouse Compact layout), or nothing (non-blocking read).
+
+    The reports are the USB HID frame the device itself sends (pyspacemouse's
+    ``AxisConvention.HID``: +x right, +y toward the user, +z down; rotations about those axes):
+    report 1 = translation X, Y, Z and report 2 = rotation Rx, Ry, Rz, each int16 little-endian,
+    350 = full deflection; report 3 = buttons."""
 
     product_string, manufacturer_string = "SpaceMouse Compact", "3Dconnexion"
     release_number, serial_number = 0x0437, "TEST"
+    vendor_id, product_id = 0x256F, 0xC635  # what pyspacemouse.open() matches devices.toml on
 
     def __init__(self):
         self.reports: list[bytes] = []
@@ -355,10 +361,16 @@ class FakeHid:
         with self.lock:
             return self.reports.pop(0) if self.reports else b""
 
-    def push_translation(self, x, y, z):  # raw HID axes in [-1, 1] (HID: +y toward user, +z down)
-        raw = [int(round(v * 350)) & 0xFFFF for v in (x, y, z)]
+    def _push(self, report_id, values):
+        raw = [int(round(v * 350)) & 0xFFFF for v in values]
         with self.lock:
-            self.reports.append(bytes([1] + [b for r in raw for b in (r & 0xFF, r >> 8)]))
+            self.reports.append(bytes([report_id] + [b for r in raw for b in (r & 0xFF, r >> 8)]))
+
+    def push_translation(self, x, y, z):  # raw HID axes in [-1, 1] (HID: +y toward user, +z down)
+        self._push(1, (x, y, z))
+
+    def push_rotation(self, rx, ry, rz):  # raw HID rotations in [-1, 1] (rz: twist of the cap)
+        self._push(2, (rx, ry, rz))
 
     def push_buttons(self, left, right):
         with self.lock:
@@ -378,11 +390,180 @@ def hid_mouse():
     return hid, device
 
 
+@pytest.fixture
+def plugged_mouse(monkeypatch):
+    """A FakeHid that pyspacemouse's own ``open()`` finds on the (faked) USB bus, so opening goes
+    through the library's device lookup and its axis-convention code, as on the real cell."""
+    import pyspacemouse.api
+
+    hid = FakeHid()
+
+    class Bus:  # easyhid.Enumeration: the one piece that needs libhidapi and a device
+        def __init__(self, *args, **kwargs):
+            pass
+
+        def find(self, *args, **kwargs):
+            return [hid]
+
+    monkeypatch.setattr(pyspacemouse.api, "Enumeration", Bus)
+    return hid
+
+
+def _demo_teleop_cfg(**overrides):
+    from omegaconf import OmegaConf
+
+    from diffusion_policy import CONFIG_DIR
+
+    cfg = OmegaConf.load(os.path.join(CONFIG_DIR, "demo_real.yaml")).teleop
+    for key, value in overrides.items():
+        OmegaConf.update(cfg, key, value, merge=False)
+    return cfg
+
+
+def _settled(teleop, hid):
+    """The command once every queued report has been read and decoded: each poll publishes a
+    command, so one stamped after the queue emptied saw the last report."""
+    assert _wait(lambda: not hid.reports)
+    t_empty = time.monotonic()
+    assert _wait(lambda: teleop.get().t_s > t_empty)
+    return teleop.get()
+
+
+def test_spacemouse_default_axes_from_config_through_pyspacemouse(plugged_mouse):
+    """Raw HID reports for physical pushes, decoded by pyspacemouse as opened on the cell, mapped
+    by demo_real.yaml's default axes: the operator faces the robot along base -x."""
+    from diffusion_policy.env.real.session import open_teleop
+    from diffusion_policy.env.real.spacemouse import DEFAULT_AXES, SpaceMouseTeleop
+
+    hid = plugged_mouse
+    cfg = _demo_teleop_cfg()
+    assert dict(cfg.axes) == DEFAULT_AXES  # the code's default is the config's
+    teleop = open_teleop(cfg)
+    assert isinstance(teleop, SpaceMouseTeleop)
+    full = cfg.max_speed_mps
+    with teleop:
+        state = teleop.device.state
+        # USB HID +y is toward the user: pushing the cap away sends negative Y.
+        hid.push_translation(0.0, -1.0, 0.0)
+        c = _settled(teleop, hid)
+        assert state.y == pytest.approx(1.0)  # pyspacemouse HID_Z_UP: +y is away from the user
+        np.testing.assert_allclose(c.v_xyz_mps, [-full, 0.0, 0.0], atol=1e-9)  # toward the robot
+        hid.push_translation(1.0, 0.0, 0.0)  # right
+        c = _settled(teleop, hid)
+        assert state.x == pytest.approx(1.0)
+        np.testing.assert_allclose(c.v_xyz_mps, [0.0, full, 0.0], atol=1e-9)
+        hid.push_translation(0.0, 0.0, -1.0)  # USB HID +z is down: pulling the cap up is -Z
+        c = _settled(teleop, hid)
+        assert state.z == pytest.approx(1.0)  # HID_Z_UP: +z up
+        np.testing.assert_allclose(c.v_xyz_mps, [0.0, 0.0, full], atol=1e-9)
+        hid.push_translation(-0.5, 0.5, 0.0)  # half left and half toward the user, together
+        c = _settled(teleop, hid)
+        expected = (0.5 - cfg.deadzone) / (1 - cfg.deadzone) * full
+        np.testing.assert_allclose(c.v_xyz_mps, [expected, -expected, 0.0], atol=1e-9)
+
+
+def test_spacemouse_rotation_is_locked(plugged_mouse):
+    """Twisting or tilting the cap never moves the arm, and does not disturb a push."""
+    from diffusion_policy.env.real.session import open_teleop
+
+    hid = plugged_mouse
+    with open_teleop(_demo_teleop_cfg()) as teleop:
+        state = teleop.device.state
+        hid.push_rotation(0.0, 0.0, 1.0)  # a pure twist of the cap (about the vertical axis)
+        c = _settled(teleop, hid)
+        assert abs(state.yaw) == pytest.approx(1.0)  # the library did decode the twist
+        np.testing.assert_array_equal(c.v_xyz_mps, 0.0)
+        hid.push_rotation(1.0, -1.0, -1.0)  # tilts and the other twist, full deflection
+        c = _settled(teleop, hid)
+        assert abs(state.roll) == abs(state.pitch) == pytest.approx(1.0)
+        np.testing.assert_array_equal(c.v_xyz_mps, 0.0)
+        assert c.ok
+        hid.push_translation(1.0, 0.0, 0.0)  # push right while still twisted
+        c = _settled(teleop, hid)
+        assert state.roll != 0.0
+        np.testing.assert_allclose(c.v_xyz_mps, [0.0, 0.1, 0.0], atol=1e-9)
+
+    with pytest.raises(SystemExit, match=r"teleop\.rotation='free': use locked"):
+        open_teleop(_demo_teleop_cfg(rotation="free"))
+
+
+def test_teleop_config_reaches_the_device(plugged_mouse):
+    from diffusion_policy.env.real.session import open_teleop
+    from diffusion_policy.env.real.spacemouse import TeleopError
+
+    hid = plugged_mouse
+    teleop = open_teleop(_demo_teleop_cfg(**{
+        "axes": {"x": "+y", "y": "-x", "z": "+z"}, "max_speed_mps": 0.05, "deadzone": 0.2,
+        "button_for_jaw": [1, 0], "poll_hz": 50, "device_name": "SpaceMouseCompact"}))
+    assert teleop.device_name == "SpaceMouseCompact"
+    assert teleop.poll_s == pytest.approx(0.02)
+    assert teleop.mapping.deadzone == 0.2 and teleop.mapping.max_speed_mps == 0.05
+    with teleop:
+        hid.push_translation(0.0, -1.0, 0.0)  # away: base +x for an operator looking along +x
+        np.testing.assert_allclose(_settled(teleop, hid).v_xyz_mps, [0.05, 0, 0], atol=1e-9)
+        hid.push_translation(0.15, 0.0, 0.0)  # inside the wider deadzone
+        np.testing.assert_array_equal(_settled(teleop, hid).v_xyz_mps, 0.0)
+        hid.push_buttons(1, 0)  # the left button now toggles the right jaw
+        assert _settled(teleop, hid).jaws == (0, 1)
+
+    # settings only the device can check fail on start(), still naming the key
+    with pytest.raises(TeleopError, match=r"teleop\.device_name='SpaceMouseNope': use one of "
+                                          r".*SpaceMouseCompact"):
+        open_teleop(_demo_teleop_cfg(device_name="SpaceMouseNope")).start()
+    hid.closed = False
+    with pytest.raises(TeleopError, match=r"teleop\.button_for_jaw=\[0, 2\]: the "
+                                          r"SpaceMouseCompact has 2 buttons, give indices 0\.\.1"):
+        open_teleop(_demo_teleop_cfg(button_for_jaw=[0, 2])).start()
+    assert hid.closed  # the refused device was let go
+
+
+@pytest.mark.parametrize("axes", [
+    {"x": "-y", "y": "+x"},  # a base axis missing
+    {"x": "-y", "y": "+x", "z": "+y"},  # a device axis twice
+    {"x": "y", "y": "+x", "z": "+z"},  # no sign
+    {"x": "-y", "y": "+x", "z": "+w"},  # not a device axis
+    {"x": "-y", "y": "+x", "z": "+z", "w": "+x"},  # not a base axis
+    {"x": "-y", "y": "+x", "z": 1},
+    "x=-y",
+])
+def test_teleop_axes_are_validated_with_one_line(axes):
+    from diffusion_policy.env.real.session import open_teleop
+    from diffusion_policy.env.real.spacemouse import TeleopMapping
+
+    with pytest.raises(ValueError, match=r"^teleop\.axes=.*: give each base axis x, y, z exactly "
+                                         r"once as a sign and a device axis") as e:
+        TeleopMapping(axes=axes)
+    assert "\n" not in str(e.value)
+    with pytest.raises(SystemExit, match=r"^error: teleop\.axes="):
+        open_teleop(_demo_teleop_cfg(axes=axes))
+
+
+def test_teleop_settings_are_validated():
+    from diffusion_policy.env.real.session import open_teleop
+
+    for key, value, message in [("deadzone", 1.0, r"teleop\.deadzone=1\.0: use a fraction"),
+                                ("max_speed_mps", 0, r"teleop\.max_speed_mps=0\.0: give a "
+                                                     r"positive speed"),
+                                ("max_speed_mps", "fast", r"teleop\.max_speed_mps='fast': give a "
+                                                          r"number"),
+                                ("poll_hz", -5, r"teleop\.poll_hz=-5\.0: give a positive rate"),
+                                ("button_for_jaw", [0], r"teleop\.button_for_jaw=\[0\]: give two "
+                                                        r"button indices"),
+                                ("button_for_jaw", 3, r"teleop\.button_for_jaw=3: give two")]:
+        with pytest.raises(SystemExit, match=r"^error: " + message):
+            open_teleop(_demo_teleop_cfg(**{key: value}))
+    # a script gets the same checks, so a dry run catches a bad mapping before the real cell
+    with pytest.raises(SystemExit, match=r"teleop\.axes="):
+        open_teleop(_demo_teleop_cfg(device="script", script="t.json", axes={"x": "+x"}))
+
+
 def test_spacemouse_deadzone_scale_and_axes(hid_mouse):
     from diffusion_policy.env.real.spacemouse import SpaceMouseTeleop, TeleopDevice, TeleopMapping
 
     hid, device = hid_mouse
-    teleop = SpaceMouseTeleop(TeleopMapping(deadzone=0.1, max_speed_mps=0.2), device=device)
+    identity = {"x": "+x", "y": "+y", "z": "+z"}  # base = device frame: checks scaling alone
+    teleop = SpaceMouseTeleop(TeleopMapping(deadzone=0.1, max_speed_mps=0.2, axes=identity),
+                              device=device)
     assert isinstance(teleop, TeleopDevice)
     with teleop:
         hid.push_translation(0.05, 0.0, 0.0)  # inside the deadzone
@@ -423,7 +604,7 @@ def test_spacemouse_read_failure_stops_motion(hid_mouse):
     hid, device = hid_mouse
     with SpaceMouseTeleop(device=device) as teleop:
         hid.push_translation(1.0, 0.0, 0.0)
-        assert _wait(lambda: teleop.get().v_xyz_mps[0] > 0)
+        assert _wait(lambda: np.abs(teleop.get().v_xyz_mps).max() > 0)
         hid.fail = True
         assert _wait(lambda: not teleop.get().ok)
         np.testing.assert_array_equal(teleop.get().v_xyz_mps, 0.0)
@@ -501,6 +682,9 @@ def test_terminal_keys_on_a_pty_cbreak_commands_and_restore():
             assert [e.command for e in keys.poll()] == [
                 Command.DELETE_REQUEST, Command.DELETE_CONFIRM,
                 Command.DELETE_REQUEST, Command.DELETE_CANCEL]
+            os.write(master, b"rhRH")
+            assert _wait(lambda: len(keys._events) >= 4)
+            assert [e.command for e in keys.poll()] == [Command.RECOVER, Command.HOME] * 2
             os.write(master, b"13q")
             assert _wait(lambda: len(keys._events) >= 3)
             events = keys.poll()
@@ -555,8 +739,9 @@ def test_terminal_restored_after_ctrl_c_in_a_child_process():
 
 
 def test_pipe_and_scripted_keys():
-    from diffusion_policy.env.real.keyboard import (KEY_HELP, LABEL_KEYS, Command, KeyboardError,
-                                                    ScriptedKeys, TerminalKeys, open_keyboard)
+    from diffusion_policy.env.real.keyboard import (KEY_HELP, KEY_MAP, LABEL_KEYS, Command,
+                                                    KeyboardError, ScriptedKeys, TerminalKeys,
+                                                    open_keyboard)
     from diffusion_policy.env.base import FAILURE_REASONS
 
     r, w = os.pipe()
@@ -591,12 +776,207 @@ def test_pipe_and_scripted_keys():
         (Command.DELETE_CONFIRM, None), (Command.LABEL, FAILURE_REASONS[0])]
     with pytest.raises(KeyboardError, match="seconds:key"):
         ScriptedKeys.from_spec("3:enter")
+    now[0] = 0.0
+    spec = ScriptedKeys.from_spec("1:r 2:h 2.5:backspace 2.6:r", clock=lambda: now[0]).start()
+    now[0] = 1.5
+    assert [e.command for e in spec.poll()] == [Command.RECOVER]
+    now[0] = 3.0  # r right after Backspace answers the delete prompt, as any key does
+    assert [e.command for e in spec.poll()] == [Command.HOME, Command.DELETE_REQUEST,
+                                                Command.DELETE_CANCEL]
 
     from diffusion_policy.env.base import SIM_ONLY_REASONS
     real_reasons = [r for r in FAILURE_REASONS if r not in SIM_ONLY_REASONS]
     assert set(LABEL_KEYS.values()) == {"success", *real_reasons}  # one key each, none for sim-only reasons
     assert all(reason in KEY_HELP for reason in real_reasons)
     assert "unstable_physics" not in KEY_HELP
+    first = KEY_HELP.splitlines()[0]  # the line demo_real.py prints
+    assert "| r recover from a protective stop" in first and "| h home (slow)" in first
+    for key, command in KEY_MAP.items():
+        if key.isalpha():
+            assert f" {key} " in first, (key, command)
     if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
         with pytest.raises(KeyboardError, match="terminal"):
             open_keyboard("display")
+
+
+def test_scripted_key_file_sends_recover_and_home(tmp_path):
+    import json
+
+    from omegaconf import OmegaConf
+
+    from diffusion_policy.env.real.keyboard import Command
+    from diffusion_policy.env.real.session import open_keys
+
+    path = tmp_path / "keys.json"
+    path.write_text(json.dumps([[0.0, "r"], [0.0, "h"], [0.0, "q"]]))
+    keys = open_keys(OmegaConf.create({"kind": "script", "script": str(path)})).start()
+    assert [e.command for e in keys.poll()] == [Command.RECOVER, Command.HOME, Command.QUIT]
+    assert keys.done
+
+
+def test_terminal_keys_stop_cleanly_on_a_hung_up_terminal():
+    import termios
+
+    from diffusion_policy.env.real.keyboard import Command, TerminalKeys
+
+    master, slave = os.openpty()
+    try:
+        keys = TerminalKeys(slave).start()
+        os.write(master, b"c")
+        assert _wait(lambda: len(keys._events) == 1)
+        os.close(master)  # hang-up: the slave now answers EIO
+        master = -1
+        with pytest.raises(termios.error):
+            termios.tcgetattr(slave)
+        assert _wait(lambda: keys.eof)  # the reader saw the hang-up and ended
+        keys.stop()  # restoring a dead terminal must not raise
+        keys.stop()
+        assert [e.command for e in keys.poll()] == [Command.START]
+    finally:
+        if master >= 0:
+            os.close(master)
+        os.close(slave)
+
+
+# ---- session: Ctrl-C, SIGTERM and SIGHUP end the same way ---------------------------------------
+
+SESSION_CHILD = """
+import sys, time
+from diffusion_policy.env.real.keyboard import TerminalKeys
+from diffusion_policy.env.real.session import StatusLine, shutdown_signals_as_keyboard_interrupt
+
+marker, log_path = sys.argv[1], sys.argv[2]
+shutdown_signals_as_keyboard_interrupt()
+status = StatusLine(0.0, stream=sys.stderr, log_stream=open(log_path, "w"))
+how = "no signal"
+keys = TerminalKeys(0).start()
+try:
+    print("READY", flush=True)
+    deadline = time.monotonic() + 20
+    while time.monotonic() < deadline:
+        status.show(f"running {time.monotonic():.2f}")
+        time.sleep(0.005)
+except KeyboardInterrupt as e:
+    how = f"KeyboardInterrupt {e}"
+    status.say("interrupted: stopping")
+finally:
+    keys.stop()
+    status.say("stopped")
+    print("bye", flush=True)  # stdout is the same terminal: must not raise after a hang-up
+    sys.stderr.write("stderr still fine\\n")
+    with open(marker, "w") as f:
+        f.write(how)
+"""
+
+
+@pytest.mark.parametrize("how", ["hangup", "sighup", "sigterm"])
+def test_session_ends_through_finally_on_hangup_and_signals(tmp_path, how):
+    """A child on a real pty (its controlling terminal, as over SSH) with the shutdown handlers
+    and a StatusLine: closing the pty master (the SSH connection dropping: the kernel sends
+    SIGHUP and every later write gets EIO), or SIGHUP/SIGTERM alone, must unwind through the
+    child's ``finally`` and exit 0."""
+    import pty
+    import signal
+    import sys
+
+    marker, log_path = tmp_path / "marker", tmp_path / "session.log"
+    pid, fd = pty.fork()
+    if pid == 0:
+        os.execv(sys.executable, [sys.executable, "-c", SESSION_CHILD, str(marker), str(log_path)])
+    out = b""
+
+    def read_until(word, deadline):
+        nonlocal out
+        while word not in out and time.monotonic() < deadline:
+            try:
+                out += os.read(fd, 4096)
+            except OSError:
+                return
+
+    try:
+        read_until(b"READY", time.monotonic() + 30)
+        assert b"READY" in out, out
+        if how == "hangup":
+            os.close(fd)
+            fd = -1
+        else:
+            os.kill(pid, signal.SIGHUP if how == "sighup" else signal.SIGTERM)
+            read_until(b"stderr still fine", time.monotonic() + 10)
+        deadline = time.monotonic() + 15
+        while time.monotonic() < deadline:
+            done, status = os.waitpid(pid, os.WNOHANG)
+            if done:
+                break
+            time.sleep(0.02)
+        else:
+            os.kill(pid, signal.SIGKILL)
+            _, status = os.waitpid(pid, 0)
+            pytest.fail(f"the child did not exit: {out[-300:]!r}")
+    finally:
+        if fd >= 0:
+            os.close(fd)
+    assert os.waitstatus_to_exitcode(status) == 0, out[-500:]
+    sig = "SIGTERM" if how == "sigterm" else "SIGHUP"
+    assert marker.read_text() == f"KeyboardInterrupt {sig}"
+    log = log_path.read_text()  # the log stream kept every message, terminal or not
+    assert "interrupted: stopping" in log and "stopped" in log
+    if how != "hangup":  # the terminal was alive: everything reached it
+        assert b"interrupted: stopping" in out and b"stopped" in out and b"bye" in out
+
+
+def test_old_signal_function_name_still_works():
+    from diffusion_policy.env.real import session
+
+    assert session.sigterm_as_keyboard_interrupt is session.shutdown_signals_as_keyboard_interrupt
+
+
+def test_status_line_stops_writing_to_a_hung_up_terminal():
+    import io
+
+    from diffusion_policy.env.real.session import StatusLine
+
+    master, slave = os.openpty()
+    stream = os.fdopen(os.dup(slave), "w")
+    try:
+        log = io.StringIO()
+        status = StatusLine(0.0, stream=stream, log_stream=log)
+        assert status.tty
+        status.say("before")
+        assert _wait(lambda: b"before" in os.read(master, 100))
+        os.close(master)  # the SSH connection drops
+        master = -1
+        status.show("a status line")  # EIO: must not raise
+        status.say("after")
+        assert status.terminal_gone
+        assert log.getvalue().endswith(" after\n")
+        stream.write("x" * 10000)  # the dead descriptor now takes anything
+        stream.flush()
+        assert os.path.samestat(os.fstat(stream.fileno()), os.stat(os.devnull))
+    finally:
+        stream.close()
+        if master >= 0:
+            os.close(master)
+        os.close(slave)
+
+
+def test_status_line_survives_a_dead_pipe_and_keeps_logging():
+    import io
+
+    from diffusion_policy.env.real.session import StatusLine
+
+    r, w = os.pipe()
+    stream = os.fdopen(w, "w")
+    log = io.StringIO()
+    status = StatusLine(0.0, stream=stream, log_stream=log)
+    status.say("first")
+    assert os.read(r, 100) == b"first\n"
+    os.close(r)  # the reader is gone: the next write gets EPIPE
+    status.say("second")
+    status.show("a status", force=True)
+    status.say("third")
+    assert status.terminal_gone
+    assert [line.split(" ", 2)[2] for line in log.getvalue().splitlines()] == [
+        "first", "second", "third"]
+    stream.write("later writes to the same descriptor go nowhere\n")
+    stream.flush()
+    stream.close()

@@ -2,9 +2,10 @@
 
 The default source reads the controlling terminal in cbreak mode (no Enter needed, no echo) from a
 background thread and always restores the terminal: on ``stop()``, on leaving the ``with`` block
-(Ctrl-C included, as cbreak keeps Ctrl-C as SIGINT) and at interpreter exit. A display-based
-listener (pynput) is used only where a display exists and when asked for; a pipe or a script feeds
-tests. ``poll()`` never blocks.
+(Ctrl-C included, as cbreak keeps Ctrl-C as SIGINT) and at interpreter exit. A terminal that hangs
+up (SSH dropped) ends the reading, and restoring it is then skipped without an error. A
+display-based listener (pynput) is used only where a display exists and when asked for; a pipe or
+a script feeds tests. ``poll()`` never blocks.
 
 The key map lives here and only here (``KEY_HELP`` prints it).
 """
@@ -34,6 +35,8 @@ class Command(str, enum.Enum):
     DELETE_CONFIRM = "delete_confirm"  # y after Backspace: delete it
     DELETE_CANCEL = "delete_cancel"  # any other key after Backspace: keep it
     QUIT = "quit"  # q
+    RECOVER = "recover"  # r: recover from a protective stop / latched fault, once the cell is clear
+    HOME = "home"  # h: move slowly to the configured home pose
     LABEL = "label"  # evaluation outcome: event.label is "success" or a FAILURE_REASONS entry
 
 
@@ -41,6 +44,8 @@ KEY_MAP: dict[str, Command] = {
     "c": Command.START,
     "s": Command.STOP_SAVE,
     "q": Command.QUIT,
+    "r": Command.RECOVER,
+    "h": Command.HOME,
     "\x7f": Command.DELETE_REQUEST,  # Backspace as most terminals send it (DEL)
     "\x08": Command.DELETE_REQUEST,  # Backspace as Ctrl-H terminals send it
 }
@@ -53,8 +58,19 @@ assert len(LABEL_KEYS) == 1 + len(REAL_FAILURE_REASONS), "more failure reasons t
 DELETE_PROMPT = "delete the last episode? [y/n]"  # show it on Command.DELETE_REQUEST
 KEY_NAMES = {"backspace": "\x7f", "bs": "\x7f"}  # for ScriptedKeys.from_spec
 
+# One line per command key, in the order KEY_HELP prints them.
+COMMAND_HELP: dict[Command, tuple[str, str]] = {
+    Command.START: ("c", "start"),
+    Command.STOP_SAVE: ("s", "stop + save"),
+    Command.DELETE_REQUEST: ("Backspace", "delete last episode (y/n)"),
+    Command.RECOVER: ("r", "recover from a protective stop (clear the cell first)"),
+    Command.HOME: ("h", "home (slow)"),
+    Command.QUIT: ("q", "quit"),
+}
+assert set(COMMAND_HELP) == set(KEY_MAP.values()), "a key in KEY_MAP has no help, or the reverse"
+
 KEY_HELP = "\n".join(
-    ["keys: c start | s stop + save | Backspace delete last episode (y/n) | q quit",
+    ["keys: " + " | ".join(f"{k} {text}" for k, text in COMMAND_HELP.values()),
      "trial labels: " + " | ".join(f"{k} {v}" for k, v in LABEL_KEYS.items())])
 
 
@@ -159,23 +175,28 @@ class TerminalKeys(_QueuedSource):
         if self._thread is not None:
             return self
         if self.is_tty:
-            self._saved = termios.tcgetattr(self.fd)
-            atexit.register(self.restore)
-            tty.setcbreak(self.fd, termios.TCSANOW)  # keeps ISIG: Ctrl-C still raises
+            try:
+                self._saved = termios.tcgetattr(self.fd)
+                atexit.register(self.restore)
+                tty.setcbreak(self.fd, termios.TCSANOW)  # keeps ISIG: Ctrl-C still raises
+            except (termios.error, OSError) as e:
+                self.restore()
+                raise KeyboardError(f"the terminal cannot be read ({e}): run from a terminal, or "
+                                    "use keyboard.kind=script") from e
         self._stop.clear()
         self._thread = threading.Thread(target=self._run, name="keyboard", daemon=True)
         self._thread.start()
         return self
 
     def restore(self) -> None:
-        """Put the terminal back as it was (idempotent)."""
+        """Put the terminal back as it was (idempotent, never raises)."""
         saved, self._saved = self._saved, None
         if saved is not None:
+            atexit.unregister(self.restore)
             try:
                 termios.tcsetattr(self.fd, termios.TCSADRAIN, saved)
-            except termios.error:
-                pass  # the terminal is gone (SSH dropped): nothing to restore
-            atexit.unregister(self.restore)
+            except (termios.error, OSError, ValueError):
+                pass  # the terminal is gone (SSH dropped, EIO) or closed: nothing to restore
 
     def stop(self) -> None:
         self._stop.set()
@@ -191,7 +212,7 @@ class TerminalKeys(_QueuedSource):
                 if not ready:
                     continue
                 data = os.read(self.fd, 64)
-            except (OSError, ValueError):
+            except (OSError, ValueError):  # EIO: the terminal hung up; EBADF: fd closed
                 data = b""
             if not data:
                 self.eof = True
@@ -242,7 +263,9 @@ class ScriptedKeys(_QueuedSource):
     def __init__(self, script: Sequence[tuple[float, str]],
                  clock: Callable[[], float] = time.monotonic):
         super().__init__(clock)
-        self.script = sorted((float(t), KEY_NAMES.get(str(k).lower(), str(k))) for t, k in script)
+        # by time only (a stable sort): keys given for the same instant keep their order
+        self.script = sorted(((float(t), KEY_NAMES.get(str(k).lower(), str(k))) for t, k in script),
+                             key=lambda step: step[0])
         self.clock = clock
         self._t0: float | None = None
         self._next = 0
