@@ -18,59 +18,8 @@ from diffusion_policy.env.real.ur10e_controller import (
     STATUS_WATCHDOG_HOLD, ControlLoop, RobotConfig, UR10eController, WaypointInterpolator,
     make_backend)
 
-START = (0.55, 0.0, 0.45)
-
-
-def _cmds(*rows):
-    """A command batch as the queue returns it: rows of (code, pos, t)."""
-    return {"cmd": np.array([r[0] for r in rows], np.int64),
-            "pos": np.array([r[1] for r in rows], np.float64).reshape(-1, 3),
-            "t": np.array([r[2] for r in rows], np.float64)}
-
-
-NO_CMDS = _cmds()
-
-
-@pytest.fixture
-def loop_factory(tmp_path):
-    """An in-process control loop on the fake ur_rtde robot (same code the process runs)."""
-    made = []
-
-    def make(**overrides):
-        fake = dict(start_tcp_pose=(*START, math.pi, 0, 0), unlock_delay_s=0.2,
-                    record_path=str(tmp_path / "calls.json"))
-        fake.update(overrides.pop("fake", {}))
-        cfg = RobotConfig(backend="fake_rtde", ip=f"fake-{len(made)}", fake=fake,
-                          protective_stop_unlock_delay_s=0.2, **overrides)
-        backend = make_backend(cfg)
-        backend.connect()
-        ring = SharedRing.create(STATE_SPECS, 2048)
-        loop = ControlLoop(cfg, backend, ring)
-        made.append((backend, ring))
-        return loop, fake_rtde._ROBOTS[cfg.ip]
-
-    yield make
-    for backend, ring in made:
-        backend.close()
-        ring.close()
-
-
-KEEPALIVE = _cmds((CMD_KEEPALIVE, [0, 0, 0], 0.0))
-
-
-def run_cycles(loop, n, cmds=None, dt=0.004, keepalive=True):
-    """``n`` control cycles; like the real cell, keep the watchdog fed unless told not to."""
-    out = []
-    idle = KEEPALIVE if keepalive else NO_CMDS
-    for i in range(n):
-        loop.cycle(cmds if (cmds is not None and i == 0) else idle)
-        out.append(loop.limiter.pos.copy())
-        time.sleep(dt)
-    return np.array(out)
-
-
-def servo_calls(robot):
-    return [c for c in robot.calls if c[0] == "servoL"]
+from fake_ur_loop import (KEEPALIVE, NO_CMDS, START, _cmds, loop_factory,  # noqa: F401
+                          run_cycles, servo_calls)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -118,14 +67,18 @@ def test_fake_rtde_matches_the_real_ur_rtde_signatures(module, cls, methods):
         fake_rtde.RTDEControlInterface("nobody-home", 250.0)
 
 
-def test_fake_robot_protective_stops_on_an_unlimited_jump():
-    """The fake enforces the jump check the controller's limiter exists for."""
+def test_fake_robot_follows_a_moderate_jump_and_protective_stops_beyond_its_speed_limit():
+    """Like a UR: a 5 cm servo jump is followed (0.5 m/s over the lookahead); a 30 cm one would
+    need 3 m/s at the TCP, above the safety limit: protective stop, script ended."""
     fake_rtde.install_fake_robot("jumpy", fake_rtde.FakeURConfig(start_tcp_pose=(*START, 3.14, 0, 0)))
     c = fake_rtde.RTDEControlInterface("jumpy", 250.0)
     r = fake_rtde.RTDEReceiveInterface("jumpy")
-    assert c.servoL([0.55, 0.0, 0.44, 3.14, 0, 0], 0.5, 0.5, 0.004, 0.1, 300)
+    assert c.setTcp([0, 0, 0.2, 0, 0, 0])
+    assert c.servoL([0.55, 0.05, 0.45, 3.14, 0, 0], 0.5, 0.5, 0.004, 0.1, 300)
+    assert not r.isProtectiveStopped() and r.getActualTCPPose()[1] > 0.0
     assert not c.servoL([0.85, 0.0, 0.44, 3.14, 0, 0], 0.5, 0.5, 0.004, 0.1, 300)
     assert r.isProtectiveStopped() and r.getSafetyStatusBits() & fake_rtde.SAFETY_BIT_PROTECTIVE_STOP
+    assert not c.isProgramRunning()
 
 
 # ------------------------------------------------------------------------------------------------
@@ -135,7 +88,7 @@ def test_fake_robot_protective_stops_on_an_unlimited_jump():
 def test_waypoint_is_reached_smoothly_with_fixed_top_down_orientation(loop_factory):
     loop, robot = loop_factory()
     goal = np.array([0.60, 0.05, 0.40])
-    path = run_cycles(loop, 250, _cmds((CMD_SCHEDULE, goal, time.time() + 0.3)))
+    path = run_cycles(loop, 250, _cmds((CMD_SCHEDULE, goal, time.monotonic() + 0.3)))
     assert np.allclose(path[-1], goal, atol=1e-3)
     steps = np.linalg.norm(np.diff(path, axis=0), axis=1)
     assert steps.max() <= loop.cfg.max_speed_mps * loop.cfg.dt_s + 1e-9
@@ -166,7 +119,7 @@ def test_nan_inf_and_huge_targets_are_rejected_and_hold_position(loop_factory, b
     loop, robot = loop_factory()
     run_cycles(loop, 5)
     here = loop.limiter.pos.copy()
-    path = run_cycles(loop, 20, _cmds((CMD_SCHEDULE, bad, time.time() + 0.1)))
+    path = run_cycles(loop, 20, _cmds((CMD_SCHEDULE, bad, time.monotonic() + 0.1)))
     assert loop.n_rejected == 1
     assert np.allclose(path, here, atol=1e-12)
     assert all(np.all(np.isfinite(c[2][0])) for c in servo_calls(robot))
@@ -178,7 +131,7 @@ def test_nan_inf_and_huge_targets_are_rejected_and_hold_position(loop_factory, b
 def test_target_jump_is_rate_limited_and_never_trips_the_robot(loop_factory):
     loop, robot = loop_factory(max_speed_mps=0.25, max_accel_mps2=1.0)
     jump = np.array([0.85, 0.3, 0.45])  # 0.42 m away, "now"
-    path = run_cycles(loop, 60, _cmds((CMD_SCHEDULE, jump, time.time() + 0.005)))
+    path = run_cycles(loop, 60, _cmds((CMD_SCHEDULE, jump, time.monotonic() + 0.005)))
     steps = np.linalg.norm(np.diff(path, axis=0), axis=1)
     assert steps.max() <= 0.25 * 0.004 + 1e-9
     accel = np.abs(np.diff(steps)) / 0.004 ** 2
@@ -189,7 +142,7 @@ def test_target_jump_is_rate_limited_and_never_trips_the_robot(loop_factory):
 
 def test_targets_outside_the_workspace_are_clamped_into_it(loop_factory):
     loop, robot = loop_factory(workspace_low_m=(0.3, -0.4, 0.35), workspace_high_m=(0.8, 0.4, 0.9))
-    path = run_cycles(loop, 200, _cmds((CMD_SCHEDULE, [0.55, 0.0, 0.10], time.time() + 0.2)))
+    path = run_cycles(loop, 200, _cmds((CMD_SCHEDULE, [0.55, 0.0, 0.10], time.monotonic() + 0.2)))
     assert path[:, 2].min() >= 0.35 - 1e-12
     assert path[-1][2] == pytest.approx(0.35)
     assert loop.box.report.n_box_clamped > 0
@@ -198,14 +151,14 @@ def test_targets_outside_the_workspace_are_clamped_into_it(loop_factory):
 
 def test_stale_targets_are_dropped(loop_factory):
     loop, _ = loop_factory()
-    path = run_cycles(loop, 20, _cmds((CMD_SCHEDULE, [0.6, 0.0, 0.45], time.time() - 0.5)))
+    path = run_cycles(loop, 20, _cmds((CMD_SCHEDULE, [0.6, 0.0, 0.45], time.monotonic() - 0.5)))
     assert loop.n_stale == 1 and np.allclose(path, START)
 
 
 def test_watchdog_holds_when_commands_stop_arriving(loop_factory):
     loop, _ = loop_factory(watchdog_timeout_s=0.15)
     far = np.array([0.55, 0.3, 0.45])
-    run_cycles(loop, 5, _cmds((CMD_SCHEDULE, far, time.time() + 2.0)))
+    run_cycles(loop, 5, _cmds((CMD_SCHEDULE, far, time.monotonic() + 2.0)))
     path = run_cycles(loop, 100, keepalive=False)  # 0.4 s without any command
     assert loop.status & STATUS_WATCHDOG_HOLD
     assert np.linalg.norm(path[-1] - far) > 0.2  # it did not carry on to the far target
@@ -217,7 +170,7 @@ def test_watchdog_holds_when_commands_stop_arriving(loop_factory):
 def test_hold_command_brakes_to_a_stop_within_the_acceleration_limit(loop_factory):
     loop, _ = loop_factory(max_speed_mps=0.25, max_accel_mps2=1.0)
     far = np.array([0.55, 0.35, 0.45])
-    moving = run_cycles(loop, 120, _cmds((CMD_SCHEDULE, far, time.time() + 1.5)))
+    moving = run_cycles(loop, 120, _cmds((CMD_SCHEDULE, far, time.monotonic() + 1.5)))
     v = np.linalg.norm(moving[-1] - moving[-2]) / 0.004
     assert v > 0.05
     path = run_cycles(loop, 150, _cmds((CMD_HOLD, [0, 0, 0], 0.0)))
@@ -228,10 +181,10 @@ def test_hold_command_brakes_to_a_stop_within_the_acceleration_limit(loop_factor
 
 def test_protective_stop_halts_servoing_and_recovers_only_on_request(loop_factory):
     loop, robot = loop_factory()
-    run_cycles(loop, 10, _cmds((CMD_SCHEDULE, [0.55, 0.1, 0.45], time.time() + 1.0)))
+    run_cycles(loop, 10, _cmds((CMD_SCHEDULE, [0.55, 0.1, 0.45], time.monotonic() + 1.0)))
     robot.raise_protective_stop("test collision")
     n_before = len(servo_calls(robot))
-    run_cycles(loop, 60, _cmds((CMD_SCHEDULE, [0.7, 0.1, 0.45], time.time() + 0.2)))
+    run_cycles(loop, 60, _cmds((CMD_SCHEDULE, [0.7, 0.1, 0.45], time.monotonic() + 0.2)))
     assert loop.status & STATUS_PROTECTIVE_STOP
     assert loop.ring.get_last()["status"] & STATUS_PROTECTIVE_STOP
     assert loop.ring.get_last()["safety_bits"] & fake_rtde.SAFETY_BIT_PROTECTIVE_STOP
@@ -258,7 +211,7 @@ def test_controller_process_streams_state_and_stops_cleanly_on_sigterm(tmp_path)
                       fake=dict(start_tcp_pose=(*START, math.pi, 0, 0), record_path=str(record)))
     robot = UR10eController(cfg).start()
     try:
-        t0 = time.time()
+        t0 = time.monotonic()
         robot.schedule_waypoint([0.6, 0.0, 0.42], t0 + 0.3)
         for _ in range(8):
             time.sleep(0.1)
@@ -539,9 +492,10 @@ def test_demo_real_episodes_load_in_the_training_dataset(demo_store):
     assert item["action"].shape == (8, 5)
 
 
-@pytest.mark.parametrize("how", ["sigterm", "ctrl_c"])
+@pytest.mark.parametrize("how", ["sigterm", "ctrl_c", "sighup"])
 def test_sigterm_or_ctrl_c_stops_every_process_and_keeps_saved_episodes(tmp_path, how, reap_process_group):
-    """SIGTERM to the script, or Ctrl-C as a terminal sends it (SIGINT to the process group)."""
+    """SIGTERM to the script, Ctrl-C as a terminal sends it (SIGINT to the process group), or an
+    SSH session dropping (SIGHUP to the process group): the same clean end."""
     from diffusion_policy.common.replay_buffer import ReplayBuffer
 
     store = tmp_path / "demos.zarr"
@@ -563,7 +517,7 @@ def test_sigterm_or_ctrl_c_stops_every_process_and_keeps_saved_episodes(tmp_path
     if how == "sigterm":
         proc.send_signal(signal.SIGTERM)
     else:
-        os.killpg(proc.pid, signal.SIGINT)
+        os.killpg(proc.pid, signal.SIGHUP if how == "sighup" else signal.SIGINT)
     _, rest = proc.communicate(timeout=60)
     assert proc.returncode == 0, "".join(lines) + rest
     assert "interrupted" in rest
@@ -634,7 +588,9 @@ def test_eval_real_on_sim_runs_one_labelled_trial_from_a_trained_checkpoint(demo
     assert r["failure_reason"] == "one_leg_only", (r, proc.stdout[-3000:])  # the operator's label
     assert r["success"] is False
     assert r["label_source"] == "operator" and r["robot"] == "sim" and r["n_pick_steps"] > 0
-    assert r["median_latency_s"] is not None
+    t = r["timing"]  # timed execution: its gaps and latencies are logged per trial
+    assert t["n_chunks"] >= 1 and t["inference_p50_s"] > 0 and t["obs_to_action_p50_s"] > 0
+    assert t["max_gap_periods"] >= 0 and r["max_target_gap_s"] is not None
     assert "Table I" in proc.stdout and "one_leg_only" in proc.stdout
     assert (out / "table_i.txt").exists() and (out / "results.json").exists()
     video = out / "videos" / "trial000_eye_in_hand_rgb.mp4"
@@ -653,9 +609,9 @@ def test_eval_real_prompt_ends_when_the_key_script_runs_out():
     keys = ScriptedKeys([(0.0, "3"), (0.1, "c")]).start()
     pending: list = []
     assert eval_real._wait_key(keys, StatusLine(), start, "start?", pending).command is Command.START
-    t0 = time.time()
+    t0 = time.monotonic()
     assert eval_real._wait_key(keys, StatusLine(), start, "start?", pending) is None
-    assert time.time() - t0 < 1.0
+    assert time.monotonic() - t0 < 1.0
     assert [e.label for e in pending] == ["one_leg_only"]  # a label typed ahead is kept
 
 
@@ -685,15 +641,16 @@ def test_eval_real_protective_stop_aborts_the_trial_and_logs_it(tmp_path, sim_ce
     try:
         ctrl = HybridController(sim_cell, max_pick_time_s=20.0, settle_s=0.2)
         threading.Timer(2.0, sim_cell.sim.collide).start()
-        t0 = time.time()
+        t0 = time.monotonic()
         row, aborted = eval_real.run_trial(sim_cell, ctrl, Hover(), cfg, 0, ScriptedKeys([]),
                                            StatusLine(), [], "hover", "none.ckpt", tmp_path)
-        assert time.time() - t0 < 15  # ended by the stop, not by the 20 s pick budget
+        assert time.monotonic() - t0 < 15  # ended by the stop, not by the 20 s pick budget
         log.append(row)
     finally:
         log.close()
         sim_cell.abort_on_faults = set()
-        assert eval_real._recover(sim_cell, StatusLine(), timeout_s=15)
+        ok, line = sim_cell.recover(timeout_s=15)
+        assert ok, line
     assert aborted is not None and FAULT_PROTECTIVE_STOP in aborted.faults
     (logged,) = read_jsonl(tmp_path / "trials.jsonl")
     assert logged["success"] is False and logged["failure_reason"] == "aborted"
@@ -737,7 +694,7 @@ def test_realsense_process_streams_resized_global_time_frames_and_writes_full_re
         cam.stop_video()
         f = cam.ring.get_last_k(20)
         assert f["rgb"].shape == (20, 64, 64, 3) and f["rgb"].dtype == np.uint8
-        assert abs(time.time() - f["timestamp"][-1]) < 0.5  # host clock (global time)
+        assert abs(time.monotonic() - f["timestamp"][-1]) < 0.5  # host clock (global time)
         assert np.median(np.diff(f["timestamp"])) == pytest.approx(1 / 30, abs=0.01)
         assert not cam.health()["stale"]
     finally:
@@ -802,7 +759,7 @@ def test_demo_recording_flags_the_episode_when_the_jaw_link_is_lost_and_keeps_ea
     def pull_during_second_episode():
         assert _wait_for(lambda: any("episode 1: recording" in m for m in status.said), 60)
         time.sleep(1.0)
-        pulled["t"] = time.time()
+        pulled["t"] = time.monotonic()
         sim_cell.sim.pull_jaw_cable()
 
     rb = ReplayBuffer.create_empty_zarr(tmp_path / "demos.zarr")
@@ -830,3 +787,65 @@ def test_demo_recording_flags_the_episode_when_the_jaw_link_is_lost_and_keeps_ea
     from diffusion_policy.env.real.real_cell import FAULT_JAW_WATCHDOG
     # back on the cable, the board reports that its watchdog took over while the link was down
     assert _wait_for(lambda: FAULT_JAW_WATCHDOG in sim_cell.faults(), 5.0)
+
+
+def test_demo_recording_flags_a_stopped_robot_program_holds_the_arm_and_r_recovers(
+        sim_cell, tmp_path):
+    """Someone stops the arm's program on the pendant mid-episode: the episode is cut there and
+    flagged (not a frozen arm recorded as a demo), the SpaceMouse does not move the arm while the
+    fault is latched, and the operator's r recovers it for the next episode."""
+    import threading
+
+    from omegaconf import OmegaConf
+
+    from diffusion_policy.common.replay_buffer import ReplayBuffer
+    from diffusion_policy.env.real.keyboard import ScriptedKeys
+    from diffusion_policy.env.real.session import StatusLine
+    from diffusion_policy.env.real.spacemouse import ScriptedTeleop
+    from diffusion_policy.scripts import demo_real
+
+    class Status(StatusLine):
+        def __init__(self):
+            super().__init__()
+            self.said, self.shown = [], []
+
+        def say(self, text):
+            self.said.append(text)
+            super().say(text)
+
+        def show(self, text, force=False):
+            self.shown.append(text)
+            super().show(text, force)
+
+    status = Status()
+    held = {}
+
+    def stop_program_during_first_episode():
+        assert _wait_for(lambda: any("episode 0: recording" in m for m in status.said), 60)
+        time.sleep(1.0)
+        sim_cell.sim.stop_program()
+        assert _wait_for(lambda: "program_stopped" in sim_cell.faults(), 5)
+        time.sleep(0.3)  # the arm brakes to a stop
+        p0 = sim_cell.get_obs(1)["robot_eef_pos"][-1].copy()
+        time.sleep(1.0)  # the teleop script keeps pushing
+        held["moved_m"] = float(np.linalg.norm(sim_cell.get_obs(1)["robot_eef_pos"][-1] - p0))
+
+    rb = ReplayBuffer.create_empty_zarr(tmp_path / "demos.zarr")
+    keys = ScriptedKeys([(0.2, "c"), (5.0, "r"), (7.0, "c"), (9.0, "s"), (40.0, "q")])
+    cfg = OmegaConf.create(dict(exemplar="chi_1", operator="tester", robot="sim",
+                                max_episodes=2, cell=dict(control_hz=10.0)))
+    sim_cell.reset(seed=0)
+    saboteur = threading.Thread(target=stop_program_during_first_episode, daemon=True)
+    saboteur.start()
+    with ScriptedTeleop(TELEOP) as teleop:
+        keys.start()
+        saved = demo_real.record_session(sim_cell, teleop, keys, rb, cfg, status)
+    saboteur.join(5)
+    assert saved == 2 and rb.n_episodes == 2
+    first, second = rb.episode_meta(0), rb.episode_meta(1)
+    assert first["flagged"] and "program_stopped" in first["faults"]
+    assert not second["flagged"], second["faults"]
+    assert held["moved_m"] < 1e-3  # nothing moved while the fault was latched
+    assert any("ROBOT FAULT program_stopped" in t for t in status.shown)  # the on-screen line
+    assert any(m.startswith("recovered") for m in status.said)
+    assert np.ptp(rb.get_episode(1)["robot_eef_pos"][:, 1]) > 0.005  # teleop works again

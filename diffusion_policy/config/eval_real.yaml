@@ -15,6 +15,8 @@ inference: auto               # auto | plain | float32 | bfloat16 | float16: CPU
 max_pick_time_s: 30.0
 stable_k: 3                   # both jaws closed this many steps -> scripted rehang
 settle_s: 2.0
+steps_per_inference: null     # observe again after this many steps of a chunk (null: the chunk less the worst recent inference time)
+action_exec_latency_s: 0.01   # chunk actions due sooner than this when inference ends are dropped
 label: operator               # operator (keyboard) | sim (robot=sim: the simulator's verdict)
 wait_for_start: true          # press c before each trial (carcass placed, cell clear)
 auto_recover: false           # recover protective stops without asking (robot=sim tests)

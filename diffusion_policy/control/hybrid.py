@@ -13,10 +13,21 @@ simulator or a device. Usage::
 action was chosen from (demo recording uses it with single-step agents). With ``on_step`` or a
 video camera the pick chunk is executed one step at a time (``wait_until`` between steps);
 otherwise the whole (truncated) chunk is scheduled at ``now + k * control_dt`` and the next
-observation is taken after its last step.
+observation is taken after its last step (``timing="chunk"``: a simulated cell, whose clock stands
+still while the policy thinks).
+
+On a cell whose clock runs during inference (the real cell) use ``timing="timed"``, the way
+real-stanford/diffusion_policy executes chunks: action ``k`` of a chunk predicted from an
+observation stamped ``t_obs`` is meant for ``t_obs + k * dt``; the ones whose time is already
+within ``action_exec_latency_s`` of now are dropped, the rest keep their stamps and replace what
+was scheduled from the first of them on, and the next observation is taken after
+``steps_per_inference`` steps, so the next inference overlaps the tail of the chunk and the arm
+never pauses between chunks. ``EpisodeResult.timing`` then reports the longest gap between
+executed targets and the observation-to-action latencies.
 """
 from __future__ import annotations
 
+import copy
 import dataclasses
 import time
 from dataclasses import dataclass, field
@@ -37,6 +48,16 @@ class HybridConfig:
     video_camera: str | None = None  # record frames of this camera (cells with ``render_frame``)
     video_hw: Sequence[int] = (240, 320)
     video_every: int = 1  # keep every k-th control step
+    timing: str = "chunk"  # chunk | timed (see the module docstring)
+    steps_per_inference: int | None = None  # timed: observe again after this many steps (None: chunk - 2)
+    action_exec_latency_s: float = 0.01  # timed: an action due sooner than this is dropped
+
+    def __post_init__(self):
+        if self.timing not in ("chunk", "timed"):
+            raise ValueError(f"hybrid timing={self.timing!r}: use chunk (simulated cell) or timed "
+                             "(a cell whose clock runs during inference)")
+        if self.steps_per_inference is not None and self.steps_per_inference < 1:
+            raise ValueError(f"steps_per_inference={self.steps_per_inference}: use >= 1 or None")
 
 
 @dataclass
@@ -55,6 +76,7 @@ class EpisodeResult:
     seed: int | None = None
     exemplar: str | None = None
     video: list | None = field(default=None, repr=False)  # (H, W, 3) uint8 frames; not in to_dict
+    timing: dict | None = None  # timed execution: gaps and latencies (see ``TimedPick.summary``)
 
     def to_dict(self) -> dict:
         d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name != "video"}
@@ -107,7 +129,13 @@ class HybridController:
                 video.append(cell.render_frame(cfg.video_camera, cfg.video_hw))
 
         grab(0)
-        while n_pick < max_steps and not fired:
+        timing = None
+        if cfg.timing == "timed" and not step_by_step:
+            timed = TimedPick(cell, detector, cfg, dt)
+            n_pick, fired, last_action = timed.run(agent, max_steps, commanded, applied,
+                                                   self._log_applied)
+            timing = timed.summary()
+        while n_pick < max_steps and not fired and timing is None:
             obs = cell.get_obs()
             self._log_applied(obs, applied)
             chunk = np.asarray(agent.act(obs), dtype=np.float64).reshape(-1, ACTION_DIM).copy()
@@ -159,7 +187,7 @@ class HybridController:
             n_pick_steps=n_pick, pick_time_s=float(pick_time), total_time_s=float(cell.now() - t_start),
             wall_time_s=time.perf_counter() - wall0, commanded_jaws=commanded, applied_jaws=applied,
             grasp_pos=None if grasp_pos is None else grasp_pos.tolist(), info=info, seed=seed,
-            exemplar=info.get("exemplar"), video=video)
+            exemplar=info.get("exemplar"), video=video, timing=timing)
 
     def _rehang(self, grasp_pos, commanded, applied, video, n_pick):
         cell, dt = self.cell, float(self.cell.control_dt_s)
@@ -185,3 +213,103 @@ class HybridController:
         if "jaw_state" in obs and "timestamp" in obs:
             applied.append([float(np.asarray(obs["timestamp"]).reshape(-1)[-1]),
                             *np.asarray(obs["jaw_state"]).reshape(-1, 2)[-1].astype(float).tolist()])
+
+
+class TimedPick:
+    """The pick phase with diffusion_policy's timed, overlapping chunk execution.
+
+    ``plan`` holds what is scheduled and not yet known to be executed; a new chunk replaces the
+    plan from its first action on, and everything scheduled before that is committed (executed:
+    fed to the stable-grasp detector, counted as pick steps, logged as commanded).
+    """
+
+    def __init__(self, cell, detector: StableGraspDetector, cfg: HybridConfig, dt: float):
+        self.cell, self.detector, self.cfg, self.dt = cell, detector, cfg, dt
+        self.plan_t = np.zeros(0)
+        self.plan_a = np.zeros((0, ACTION_DIM))
+        self.executed_t: list[float] = []
+        self.inference_s: list[float] = []  # observation stamp -> chunk in hand
+        self.obs_to_action_s: list[float] = []  # observation stamp -> its first executed action
+        self.n_dropped = 0
+
+    def _commit(self, until_t: float, commanded: list) -> tuple[int, np.ndarray | None]:
+        """Plan entries due before ``until_t`` are executed; returns (how many, the last)."""
+        n = int(np.searchsorted(self.plan_t, until_t, side="left"))
+        last = None
+        for t, a in zip(self.plan_t[:n], self.plan_a[:n]):
+            self.detector.update(a[JAWS])
+            commanded.append([float(t), float(a[3]), float(a[4])])
+            self.executed_t.append(float(t))
+            last = a
+        self.plan_t, self.plan_a = self.plan_t[n:], self.plan_a[n:]
+        return n, last
+
+    def run(self, agent, max_steps: int, commanded: list, applied: list, log_applied):
+        cell, cfg, dt = self.cell, self.cfg, self.dt
+        n_pick, fired, last_action = 0, False, None
+        t_next_obs = None
+        while True:
+            if t_next_obs is not None:
+                cell.wait_until(t_next_obs)
+            obs = cell.get_obs()
+            log_applied(obs, applied)
+            t_obs = float(np.asarray(obs["timestamp"]).reshape(-1)[-1])
+            chunk = np.asarray(agent.act(obs), dtype=np.float64).reshape(-1, ACTION_DIM).copy()
+            if len(chunk) == 0:
+                raise ValueError("pick agent returned an empty action chunk")
+            n_chunk = len(chunk)
+            chunk[:, JAWS] = binarize_jaws(np.nan_to_num(chunk[:, JAWS]), "bit")
+            now = cell.now()
+            self.inference_s.append(now - t_obs)
+            ts = t_obs + dt * np.arange(1, n_chunk + 1)
+            fresh = ts > now + cfg.action_exec_latency_s
+            if not fresh.any():  # inference overran the whole chunk: its last action, next step
+                k = int(np.ceil((now + cfg.action_exec_latency_s - t_obs) / dt))
+                ts, chunk, fresh = np.array([t_obs + k * dt]), chunk[-1:], np.array([True])
+            self.n_dropped += int(np.sum(~fresh))
+            ts, chunk = ts[fresh], chunk[fresh]
+            # what was scheduled before the new chunk's first action has been (or will be) run
+            n, last = self._commit(ts[0], commanded)
+            n_pick += n
+            last_action = last if last is not None else last_action
+            room = max_steps - n_pick
+            if room <= 0:
+                break
+            ts, chunk = ts[:room], chunk[:room]
+            idx = copy.deepcopy(self.detector).first_fire_index(chunk)
+            if idx is not None:
+                ts, chunk, fired = ts[: idx + 1], chunk[: idx + 1], True
+            cell.exec_actions(chunk, ts)
+            self.plan_t, self.plan_a = ts, chunk
+            self.obs_to_action_s.append(float(ts[0] - t_obs))
+            if fired or n_pick + len(ts) >= max_steps:
+                break
+            t_next_obs = t_obs + dt * min(self._steps_per_inference(n_chunk),
+                                          int(round((ts[-1] - t_obs) / dt)))
+        if len(self.plan_t):  # the rest of the last plan runs out
+            cell.wait_until(float(self.plan_t[-1]))
+            n, last = self._commit(np.inf, commanded)
+            n_pick += n
+            last_action = last if last is not None else last_action
+        return n_pick, fired, last_action
+
+    def _steps_per_inference(self, n_chunk: int) -> int:
+        """Observe again early enough that the next chunk arrives before this one runs out:
+        the configured count, or the chunk less the recent worst inference time and one step."""
+        if self.cfg.steps_per_inference is not None:
+            return int(self.cfg.steps_per_inference)
+        worst = max(self.inference_s[-5:]) + self.cfg.action_exec_latency_s
+        return max(1, n_chunk - int(np.ceil(worst / self.dt)) - 1)
+
+    def summary(self) -> dict:
+        gaps = np.diff(self.executed_t) if len(self.executed_t) > 1 else np.zeros(0)
+        return dict(
+            n_chunks=len(self.inference_s), n_dropped_late=self.n_dropped,
+            max_gap_s=float(gaps.max()) if len(gaps) else 0.0,
+            max_gap_periods=float(gaps.max() / self.dt) if len(gaps) else 0.0,
+            inference_p50_s=float(np.median(self.inference_s)) if self.inference_s else None,
+            inference_max_s=float(np.max(self.inference_s)) if self.inference_s else None,
+            obs_to_action_p50_s=float(np.median(self.obs_to_action_s))
+            if self.obs_to_action_s else None,
+            obs_to_action_max_s=float(np.max(self.obs_to_action_s))
+            if self.obs_to_action_s else None)

@@ -1,11 +1,16 @@
 """Record SpaceMouse demonstrations on the real cell: ``python demo_real.py [overrides]``.
 
 Keys (terminal, works over SSH): ``c`` home + start an episode, ``s`` stop and save it, Backspace
-then ``y`` delete the last saved episode, ``q`` quit. Each control step stores the newest aligned
+then ``y`` delete the last saved episode, ``r`` recover from a robot fault (protective, safeguard
+or emergency stop, the control script stopped) once the cell is clear, ``h`` move slowly to the
+home pose (check the path first), ``q`` quit. The status line names any fault and what to do
+about it; while one is latched, or while the arm needs homing (it starts away from its tool
+orientation or outside the workspace), the SpaceMouse does not move the arm. Each control step stores the newest aligned
 observation, the commanded action ``[x, y, z, g_L, g_R]`` (the target sent for the next step) and
 the step's wall-clock ``timestamp``, with the same keys and layout as the simulated demos, so ``train.py`` trains on them unchanged. An
 episode is published to the store only when it is saved whole; a crash, Ctrl-C or SIGTERM loses
-at most the unsaved one. ``robot=sim`` runs the same stack against simulated hardware.
+at most the unsaved one; SIGHUP (the SSH session dropped) ends the session the same way.
+``robot=sim`` runs the same stack against simulated hardware.
 
 Examples::
 
@@ -28,7 +33,7 @@ from diffusion_policy import CONFIG_DIR
 from diffusion_policy.action import WorkspaceBox
 from diffusion_policy.env.real.process_utils import Pacer
 from diffusion_policy.env.real.session import (Preview, StatusLine, open_keys, open_teleop,
-                                               sigterm_as_keyboard_interrupt)
+                                               shutdown_signals_as_keyboard_interrupt)
 
 FLOAT64_KEYS = ("timestamp",)
 
@@ -84,6 +89,7 @@ def record_session(cell, teleop, keys_src, rb, cfg, status, preview=None) -> int
     Runs until ``q``, ``cfg.max_episodes`` saved episodes, or KeyboardInterrupt (propagated).
     """
     from diffusion_policy.env.real.keyboard import Command
+    from diffusion_policy.env.real.real_cell import CellNotReady
 
     saved_here, rec = 0, EpisodeRecorder()
     obs_keys = [*cell.camera_keys, "robot_joint_pos", "robot_eef_pos", "jaw_state"]
@@ -100,7 +106,12 @@ def record_session(cell, teleop, keys_src, rb, cfg, status, preview=None) -> int
                 break
             elif ev.command is Command.START and not rec.active:
                 status.say(f"episode {rb.n_episodes}: homing ...")
-                obs = cell.reset(seed=rb.n_episodes, exemplar=None)
+                try:
+                    obs = cell.reset(seed=rb.n_episodes, exemplar=None)
+                except CellNotReady as e:
+                    status.say(f"NOT READY: {e} (r recovers, h homes)")
+                    target = _actual(cell)
+                    continue
                 target = obs["robot_eef_pos"][-1].astype(np.float64)
                 teleop.reset((0, 0))
                 rec.begin()
@@ -118,11 +129,26 @@ def record_session(cell, teleop, keys_src, rb, cfg, status, preview=None) -> int
                 status.say(f"deleted the last episode; {rb.n_episodes} remain")
             elif ev.command is Command.DELETE_CANCEL:
                 status.say("kept it")
+            elif ev.command in (Command.RECOVER, Command.HOME):
+                if rec.active:  # what was recorded before the fault is kept, flagged
+                    _videos(cell, cfg, rb.n_episodes, start=False)
+                    saved_here += _save(rb, rec, cfg, status)
+                if ev.command is Command.RECOVER:
+                    ok, line = cell.recover()
+                else:
+                    status.say("homing slowly ...")
+                    ok, line = cell.home()
+                status.say(line)
+                target = _actual(cell)  # the teleop target restarts where the arm is
         if quit_:
             break
         cmd = teleop.get()
         v = cmd.v_xyz_mps if cmd.ok else np.zeros(3)
-        target = box.clamp(target + v * dt)
+        robot_line = cell.robot_line()
+        if robot_line == "ok":
+            target = box.clamp(target + v * dt)
+        else:  # a fault or a needed home: nothing moves; the target waits where the arm is
+            target = _actual(cell)
         action = np.concatenate([target, np.asarray(cmd.jaws, dtype=np.float64)])
         t_now = cell.now()
         cell.exec_actions(action[None], np.array([t_now + dt]))
@@ -139,7 +165,7 @@ def record_session(cell, teleop, keys_src, rb, cfg, status, preview=None) -> int
                 saved_here += _save(rb, rec, cfg, status)
         if preview is not None:
             preview.show(obs, cell.camera_keys)
-        status.show(_status_text(rec, rb, obs, action, faults))
+        status.show(_status_text(rec, rb, obs, action, faults, robot_line))
         if cfg.max_episodes is not None and saved_here >= cfg.max_episodes:
             break
         pacer.wait()
@@ -151,7 +177,7 @@ def run(cfg: DictConfig) -> int:
     from diffusion_policy.env.real.keyboard import KEY_HELP
     from diffusion_policy.env.real.real_cell import RealCell
 
-    sigterm_as_keyboard_interrupt()
+    shutdown_signals_as_keyboard_interrupt()
     cell_cfg = OmegaConf.to_container(cfg.cell, resolve=True)
     status = StatusLine(cfg.status_every_s)
     keys_src = open_keys(cfg.keyboard)
@@ -212,7 +238,11 @@ def _save(rb, rec: EpisodeRecorder, cfg, status) -> int:
     return 1
 
 
-def _status_text(rec, rb, obs, action, faults) -> str:
+def _actual(cell) -> np.ndarray:
+    return cell.get_obs(1)["robot_eef_pos"][-1].astype(np.float64)
+
+
+def _status_text(rec, rb, obs, action, faults, robot_line: str = "ok") -> str:
     mode = f"REC {len(rec.steps):4d} steps" if rec.active else "idle (c to start)"
     p = obs["robot_eef_pos"][-1]
     j = obs["jaw_state"][-1]
@@ -220,6 +250,8 @@ def _status_text(rec, rb, obs, action, faults) -> str:
             f"jaws cmd {int(action[3])}{int(action[4])} applied {int(j[0])}{int(j[1])}")
     if faults:
         text += " | FAULTS " + ",".join(sorted(faults))
+    if robot_line != "ok":
+        text += " | ROBOT " + robot_line
     return text
 
 

@@ -1,10 +1,15 @@
 """Evaluate a trained policy on the real cell: ``python eval_real.py checkpoint=<ckpt> [overrides]``.
 
-Each trial: the cell homes and opens the jaws, the policy drives the pick (action chunks stamped
-from the observation time; actions whose time passed during inference are dropped), a stable
-grasp hands over to the scripted 7-waypoint rehang ending with the release at the shackle, then
-the operator labels the outcome (``1`` success, ``2``.. a failure reason; keys are printed). A
-protective stop aborts the trial (logged as ``aborted``). Every trial is appended and flushed to
+Each trial: the cell homes and opens the jaws, the policy drives the pick with timed execution
+(action ``k`` of a chunk is stamped ``t_obs + k dt`` from its observation's time, the ones already
+late are dropped, the rest keep their stamps, and the next inference starts before the chunk
+runs out, so the arm does not pause between chunks), a stable grasp hands over to the scripted
+7-waypoint rehang ending with the release at the shackle, then the operator labels the outcome
+(``1`` success, ``2``.. a failure reason; keys are printed). Any robot fault (protective,
+safeguard or emergency stop, the control script stopped, ...) aborts the trial (logged as
+``aborted`` with the fault); ``r`` recovers, ``h`` homes, both after the operator has checked the
+cell. An arm that starts away from its tool orientation or outside the workspace is not servoed
+until the operator homes it (``h``: a slow moveJ to ``cell.ur10e.home_joints_rad``). Every trial is appended and flushed to
 ``trials.jsonl`` in the run directory, from which Table I is printed and written at the end, with
 ``report.html`` (every trial and its videos; also: ``python -m diffusion_policy.common.eval_report
 trials.jsonl``, ``... --html <run directory>``). ``robot=sim`` runs the whole stack against
@@ -30,34 +35,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from diffusion_policy import CONFIG_DIR
 from diffusion_policy.env.real.session import (StatusLine, open_keys,
-                                               sigterm_as_keyboard_interrupt)
-
-
-class LatencyCompensatedAgent:
-    """Drops the head of each chunk that inference latency made stale.
-
-    Action ``i`` of a chunk predicted from an observation stamped ``t_obs`` is meant for
-    ``t_obs + (i + 1) dt``; when inference ends at ``now``, the actions whose time has passed are
-    dropped, so the rest runs on time instead of everything running late. At least one is kept.
-    """
-
-    def __init__(self, agent, cell):
-        self.agent, self.cell = agent, cell
-        self.n_dropped = 0
-        self.latencies_s: list[float] = []
-
-    def reset(self) -> None:
-        self.agent.reset()
-
-    def act(self, obs):
-        chunk = self.agent.act(obs)
-        t_obs = float(np.asarray(obs["timestamp"]).reshape(-1)[-1])
-        latency = self.cell.now() - t_obs
-        self.latencies_s.append(latency)
-        n_stale = int(np.floor(latency / self.cell.control_dt_s))
-        n_stale = min(max(n_stale, 0), len(chunk) - 1)
-        self.n_dropped += n_stale
-        return chunk[n_stale:]
+                                               shutdown_signals_as_keyboard_interrupt)
 
 
 class JsonlLog:
@@ -116,19 +94,37 @@ def _wait_key(keys_src, status, want, prompt: str, pending: list):
         time.sleep(0.02)
 
 
-def _recover(cell, status, timeout_s: float = 60.0) -> bool:
-    """Unlock a protective stop (after the UR's delay) and wait until the arm is servoing."""
-    from diffusion_policy.env.real.ur10e_controller import STATUS_PROTECTIVE_STOP
+def make_ready(cell, keys_src, status, pending: list, auto_recover: bool = False) -> bool:
+    """Until the arm can servo: show what is wrong and act on the operator's ``r`` / ``h``.
 
-    cell.recover_protective_stop()
-    deadline = time.time() + timeout_s
-    while time.time() < deadline:
-        if not int(cell.robot.get_state()["status"]) & STATUS_PROTECTIVE_STOP:
-            status.say("protective stop cleared")
+    Returns False when the operator quits. ``auto_recover`` (simulated hardware) recovers
+    without asking; homing always needs the key: only a person can see that the path is clear."""
+    from diffusion_policy.env.real.keyboard import Command
+    from diffusion_policy.env.real.real_cell import CellNotReady
+
+    while True:
+        try:
+            cell.require_ready()
             return True
-        time.sleep(0.1)
-    status.say("protective stop NOT cleared: check the teach pendant")
-    return False
+        except CellNotReady as e:
+            problem = str(e)
+        if auto_recover and "FAULT" in problem:
+            ok, line = cell.recover()
+            status.say(line)
+            if ok:
+                continue
+        ev = _wait_key(keys_src, status,
+                       lambda e: e.command in (Command.RECOVER, Command.HOME),
+                       f"NOT READY: {problem}\n  clear the cell, then r to recover or h to home "
+                       "slowly (check the path is clear); q quits", pending)
+        if ev is None:
+            return False
+        if ev.command is Command.RECOVER:
+            ok, line = cell.recover()
+        else:
+            status.say("homing slowly ...")
+            ok, line = cell.home()
+        status.say(line)
 
 
 def run_trial(cell, ctrl, agent, cfg, trial: int, keys_src, status, pending: list, method: str,
@@ -147,13 +143,14 @@ def run_trial(cell, ctrl, agent, cfg, trial: int, keys_src, status, pending: lis
             videos.append(os.path.relpath(path, out))  # beside the report: report.html links it
     status.say(f"trial {trial + 1}: running ({method})")
     t_wall = time.time()
+    t_start = time.monotonic()
     aborted, result = None, None
     try:
         result = ctrl.run_episode(agent, seed=trial,
                                   reset_options={"exemplar": cfg.exemplar})
     except TrialAborted as e:
         aborted = e
-        status.say(f"trial {trial + 1}: ABORTED ({', '.join(e.faults)})")
+        status.say(f"trial {trial + 1}: ABORTED ({', '.join(e.faults)}): {cell.robot_line()}")
     finally:
         for cam in cell.cameras.values():
             if cfg.video:
@@ -178,7 +175,7 @@ def run_trial(cell, ctrl, agent, cfg, trial: int, keys_src, status, pending: lis
     row = dict(method=method, exemplar=cfg.exemplar, trial=trial, seed=trial,
                success=bool(success), failure_reason=reason,
                time_s=(result.total_time_s if result is not None
-                       else time.time() - t_wall),
+                       else time.monotonic() - t_start),
                robot=cfg.robot, checkpoint=str(ckpt_path), faults=info["faults"],
                flagged=info["flagged"], label_source=cfg.label,
                stable_grasp=None if result is None else result.stable_grasp,
@@ -186,9 +183,8 @@ def run_trial(cell, ctrl, agent, cfg, trial: int, keys_src, status, pending: lis
                n_pick_steps=None if result is None else result.n_pick_steps,
                grasp_pos=None if result is None else result.grasp_pos,
                n_stale_actions=info.get("n_stale_actions"),
-               n_latency_dropped=getattr(agent, "n_dropped", None),
-               median_latency_s=float(np.median(agent.latencies_s))
-               if getattr(agent, "latencies_s", None) else None,
+               max_target_gap_s=info.get("max_target_gap_s"),
+               timing=None if result is None else result.timing,
                commanded_jaws=None if result is None else result.commanded_jaws,
                applied_jaws=None if result is None else result.applied_jaws,
                videos=videos, wall_start=t_wall)
@@ -205,10 +201,9 @@ def run(cfg: DictConfig) -> int:
     from diffusion_policy.control.hybrid import HybridConfig, HybridController
     from diffusion_policy.control.policy_agent import PolicyAgent
     from diffusion_policy.env.real.keyboard import Command
-    from diffusion_policy.env.real.real_cell import (FAULT_CONTROLLER, FAULT_PROTECTIVE_STOP,
-                                                     RealCell)
+    from diffusion_policy.env.real.real_cell import ROBOT_FAULTS, CellNotReady, RealCell
 
-    sigterm_as_keyboard_interrupt()
+    shutdown_signals_as_keyboard_interrupt()
     torch.set_num_threads(max(1, min(4, os.cpu_count() or 1)))
     if cfg.label not in ("operator", "sim") or (cfg.label == "sim" and cfg.robot != "sim"):
         raise SystemExit(f"error: label={cfg.label!r}: use operator, or sim with robot=sim")
@@ -237,37 +232,45 @@ def run(cfg: DictConfig) -> int:
     if missing:
         raise SystemExit(f"error: the checkpoint needs camera(s) {missing}; cell.cameras has "
                          f"{cell.camera_keys}: add them to cell.cameras")
-    agent = LatencyCompensatedAgent(PolicyAgent(policy, shape_meta, cfg.device), cell)
+    agent = PolicyAgent(policy, shape_meta, cfg.device)
     pending: list = []
     n_done = 0
     try:
         cell.start()
         keys_src.start()
-        cell.abort_on_faults = {FAULT_PROTECTIVE_STOP, FAULT_CONTROLLER}
-        ctrl = HybridController(cell, HybridConfig(max_pick_time_s=cfg.max_pick_time_s,
-                                                   stable_k=cfg.stable_k, settle_s=cfg.settle_s))
-        for trial in range(cfg.n_trials):
+        cell.abort_on_faults = set(ROBOT_FAULTS)
+        ctrl = HybridController(cell, HybridConfig(
+            max_pick_time_s=cfg.max_pick_time_s, stable_k=cfg.stable_k, settle_s=cfg.settle_s,
+            timing="timed", steps_per_inference=cfg.steps_per_inference,
+            action_exec_latency_s=cfg.action_exec_latency_s))
+        trial = 0
+        while trial < cfg.n_trials:
+            if not make_ready(cell, keys_src, status, pending, cfg.auto_recover):
+                break
             if cfg.wait_for_start and _wait_key(
                     keys_src, status, lambda e: e.command is Command.START,
                     f"trial {trial + 1}/{cfg.n_trials}: place the carcass, c to start, q to quit",
                     pending) is None:
                 break
-            row, aborted = run_trial(cell, ctrl, agent, cfg, trial, keys_src, status, pending,
-                                     method, ckpt_path, out)
+            try:
+                row, aborted = run_trial(cell, ctrl, agent, cfg, trial, keys_src, status,
+                                         pending, method, ckpt_path, out)
+            except CellNotReady as e:  # the arm stopped being ready while homing for the trial
+                status.say(f"trial {trial + 1} not started: {e}")
+                continue
             if row is None:
                 break
             success, reason = row["success"], row["failure_reason"]
             log.append(row)
             n_done += 1
-            status.say(f"trial {trial + 1}: {'SUCCESS' if success else 'FAILED'}"
+            trial += 1
+            status.say(f"trial {trial}: {'SUCCESS' if success else 'FAILED'}"
                        + (f" ({reason})" if reason else "") + f"  [{out / 'trials.jsonl'}]")
-            if aborted is not None and FAULT_PROTECTIVE_STOP in aborted.faults:
-                if not cfg.auto_recover and _wait_key(
-                        keys_src, status, lambda e: e.command is Command.START,
-                        "protective stop: clear the cell, then c to unlock and continue "
-                        "(q quits)", pending) is None:
-                    break
-                _recover(cell, status)
+            t = row.get("timing") or {}
+            if t.get("max_gap_periods") is not None:
+                status.say(f"  timing: longest pause between targets {t['max_gap_periods']:.1f} "
+                           f"control periods, inference p50 {1e3 * t['inference_p50_s']:.0f} ms, "
+                           f"observation -> action p50 {1e3 * t['obs_to_action_p50_s']:.0f} ms")
     except KeyboardInterrupt:
         status.say("interrupted: stopping (logged trials are kept)")
     finally:

@@ -21,7 +21,13 @@ ur10e:
   payload_kg: 4.0                               # dual-jaw pneumatic gripper
   payload_cog_m: [0.0, 0.0, 0.08]
   watchdog_timeout_s: 0.5      # no command for this long: the controller holds position
-  rtde_watchdog_hz: 10         # robot side: the UR stops if servo cycles stop arriving (0: off)
+  rtde_watchdog_hz: 10         # robot side: the UR stops the script if servo cycles stop arriving (0: off)
+  tool_rotvec: [3.14159265, 0.0, 0.0]           # tool down, as the pendant shows it (rx, ry, rz)
+  orientation_tolerance_deg: 5.0                # further off at start-up: servoing refused until homed
+  home_joints_rad: null        # REQUIRED for homing: the 6 joint angles of a safe tool-down pose inside the workspace (pendant, Move tab)
+  home_speed_rad_s: 0.35       # homing moveJ, leading joint (20 deg/s)
+  home_accel_rad_s2: 0.5
+  rt_priority: 0               # SCHED_FIFO priority of the controller process (e.g. 80; needs rtprio permission; 0: off)
 jaws: {port: null, serial_number: null}         # null: found by USB VID:PID
 home_pos_m: [0.62, 0.0, 0.30]
 rehang: {}                    # RehangConfig fields: set shackle_pos_m for your line

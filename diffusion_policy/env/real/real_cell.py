@@ -1,11 +1,14 @@
 """The real ChicGrasp cell behind the ``Cell`` protocol: UR10e + RealSense cameras + jaw board.
 
 Each device runs in its own process (robot, one per camera; the jaw driver in a thread) and meets
-this class in shared-memory rings with wall-clock timestamps. ``exec_actions`` only schedules:
-a feeder thread hands each target to the controller shortly before its time and drops the ones
-whose time has passed (latency compensation). ``get_obs`` aligns the newest frames of every
-device on the control clock. Faults (camera stall, jaw link lost, protective stop) are latched
-and reported by ``info()``; the cell never decides success (the operator labels it).
+this class in shared-memory rings with timestamps on one monotonic clock (``clock.now_s``).
+``exec_actions`` only schedules: a feeder thread hands each target to the controller shortly
+before its time and drops the ones whose time has passed (latency compensation). ``get_obs``
+aligns the newest frames of every device on the control clock. Faults (camera stall, jaw link
+lost, every robot fault the controller latches: protective/safeguard/emergency stop, program
+stopped, ...) are latched and reported by ``info()``; the cell never decides success (the
+operator labels it). ``reset`` refuses (:class:`CellNotReady`) while the arm needs homing or a
+robot fault is latched: the operator's ``home()`` and ``recover()`` clear those.
 
 ``robot: sim`` builds the same processes on simulated hardware (``sim_hardware.py``).
 """
@@ -25,9 +28,12 @@ from diffusion_policy.action import JAWS, POS, RehangConfig, binarize_jaws
 from diffusion_policy.env.base import RGB_KEYS
 from diffusion_policy.env.real.realsense import (CameraConfig, CameraProcess, RealSenseSource,
                                                  SimFrameSource)
-from diffusion_policy.env.real.ur10e_controller import (STATUS_PROTECTIVE_STOP,
+from diffusion_policy.env.real.clock import now_s
+from diffusion_policy.env.real.ur10e_controller import (FAULTS, STATUS_HOMING, STATUS_NEEDS_HOME,
+                                                        STATUS_PROTECTIVE_STOP,
                                                         STATUS_WATCHDOG_HOLD, RobotConfig,
-                                                        UR10eController)
+                                                        UR10eController, describe_state,
+                                                        fault_names)
 
 log = logging.getLogger("chicgrasp.real_cell")
 
@@ -36,6 +42,7 @@ FAULT_SERIAL_LINK = "serial_link_lost"
 FAULT_JAW_WATCHDOG = "jaw_watchdog"
 FAULT_CAMERA_STALL = "camera_stall"  # reported as camera_stall:<key>
 FAULT_CONTROLLER = "controller_exited"
+ROBOT_FAULTS = frozenset(FAULTS) | {FAULT_CONTROLLER}  # any of these: the arm is not under control
 
 
 @dataclass
@@ -69,6 +76,11 @@ class RealCellConfig:
         if bad:
             raise ValueError(f"cell.cameras: unknown key(s) {bad}; use {list(RGB_KEYS)}")
         return cfg
+
+
+class CellNotReady(RuntimeError):
+    """The cell cannot start a trial or an episode: the arm needs homing, or a robot fault is
+    latched. The message is one line saying what to do."""
 
 
 class TrialAborted(RuntimeError):
@@ -128,6 +140,7 @@ class RealCell:
         self._label: tuple[bool | None, str | None] = (None, None)
         self._n_stale = 0
         self._n_sent = 0
+        self._sent_t: collections.deque = collections.deque(maxlen=4096)  # targets' stamps
         self._commanded = np.zeros(5)
         self._feeder: threading.Thread | None = None
         self._stop = threading.Event()
@@ -178,7 +191,7 @@ class RealCell:
             robot_cfg = RobotConfig.from_dict(robot_cfg)
             for cam in self.cameras.values():
                 cam.start()
-            self.jaws = SerialJaws(clock=time.time, **jaw_kwargs).start()
+            self.jaws = SerialJaws(clock=now_s, **jaw_kwargs).start()
             # the robot last, and the feeder (its watchdog keep-alive) right after it
             self.robot = UR10eController(robot_cfg).start()
             self._stop.clear()
@@ -228,7 +241,7 @@ class RealCell:
     def _feed(self) -> None:
         last_keepalive = 0.0
         while not self._stop.wait(self.cfg.feeder_period_s):
-            now = time.time()
+            now = now_s()
             try:
                 times, actions = self._schedule.pop_until(now + self.cfg.lead_s)
                 for t, a in zip(times, actions):
@@ -237,6 +250,7 @@ class RealCell:
                         continue
                     self.robot.schedule_waypoint(a[POS], t)
                     self._n_sent += 1
+                    self._sent_t.append(float(t))
                     self._pending_jaws.append((t, a[JAWS].copy()))
                     last_keepalive = now
                 if now - last_keepalive > 0.05:
@@ -263,7 +277,9 @@ class RealCell:
             if not self.robot.alive:
                 new.add(FAULT_CONTROLLER)
             elif self.robot.state_ring.count:
-                if int(self.robot.get_state()["status"]) & STATUS_PROTECTIVE_STOP:
+                st = self.robot.get_state()
+                new.update(fault_names(int(st["fault_bits"])))
+                if int(st["status"]) & STATUS_PROTECTIVE_STOP:
                     new.add(FAULT_PROTECTIVE_STOP)
         if jaw_state.faults & (JawFault.LINK_LOST | JawFault.ACK_TIMEOUT) or not jaw_state.link_ok:
             new.add(FAULT_SERIAL_LINK)
@@ -280,29 +296,29 @@ class RealCell:
 
     # ------------------------------------------------------------------ Cell protocol
     def now(self) -> float:
-        return time.time()
+        return now_s()
 
     def wait_until(self, t_s: float) -> None:
-        """Sleep until wall-clock ``t_s``; raises :class:`TrialAborted` on an abort fault."""
+        """Sleep until ``t_s`` (``now()``'s clock); raises :class:`TrialAborted` on an abort fault."""
         while True:
             hit = self.abort_on_faults & self.faults()
             if hit:
                 self._schedule.clear()
                 self.robot.hold()
                 raise TrialAborted(hit)
-            remaining = t_s - time.time()
+            remaining = t_s - now_s()
             if remaining <= 0:
                 return
             time.sleep(min(remaining, 0.02))
 
     def exec_actions(self, actions: np.ndarray, timestamps: np.ndarray) -> None:
-        """Schedule targets at wall-clock times; replaces anything scheduled from the first on."""
+        """Schedule targets at ``now()``-clock times; replaces anything scheduled from the first on."""
         actions = np.asarray(actions, dtype=np.float64).reshape(-1, 5).copy()
         timestamps = np.asarray(timestamps, dtype=np.float64).reshape(-1)
         if len(actions) != len(timestamps):
             raise ValueError(f"exec_actions got {len(actions)} actions, {len(timestamps)} times")
         actions[:, JAWS] = binarize_jaws(np.nan_to_num(actions[:, JAWS]), "bit")
-        fresh = timestamps >= time.time()
+        fresh = timestamps >= now_s()
         self._n_stale += int(np.sum(~fresh))
         if fresh.any():
             self._schedule.add(actions[fresh], timestamps[fresh])
@@ -317,7 +333,7 @@ class RealCell:
             k = min(cam.ring.capacity - 1, max(4, int(np.ceil(n * dt * cam.cfg.fps)) + 4))
             cam_frames[key] = cam.ring.get_last_k(k)
             latest.append(float(cam_frames[key]["timestamp"][-1]))
-        t_last = min(latest) if latest else time.time()
+        t_last = min(latest) if latest else now_s()
         t_obs = t_last - dt * np.arange(n - 1, -1, -1)
         obs = {}
         for key, f in cam_frames.items():
@@ -346,29 +362,34 @@ class RealCell:
             raise ValueError(f"real cell reset: unknown option(s) {unknown}; valid: exemplar")
         self._schedule.clear()
         self._pending_jaws.clear()
+        self.require_ready()
         self.jaws.set(0, 0, wait=True)
-        self.move_to(self.home_pos_m, timeout_s=options.get("timeout_s", 30.0))
+        if not self.move_to(self.home_pos_m, timeout_s=options.get("timeout_s", 30.0)):
+            start = np.round(self.home_pos_m, 3).tolist()
+            raise CellNotReady(f"the arm did not reach the start pose {start}: "
+                               f"{self.robot_line()}")
         if self.sim is not None:
             self.sim.reset(seed=seed, exemplar=options.get("exemplar"))
         # a camera that was stalling (a loose cable re-seated, a busy host) must be streaming again
         # before the faults are cleared, or its last stale check latches onto the new trial; one
         # that stays dead past the timeout is flagged again by the feeder, as it should be
-        deadline = time.time() + self.cfg.ready_timeout_s
-        while time.time() < deadline and any(cam.health()["stale"] for cam in self.cameras.values()):
+        deadline = now_s() + self.cfg.ready_timeout_s
+        while now_s() < deadline and any(cam.health()["stale"] for cam in self.cameras.values()):
             time.sleep(0.02)
         # the same for the jaw board: a link coming back or a board still reporting SAFE from an
         # earlier watchdog trip (it returns to RUN on the next acknowledged command) would latch
         # its fault onto the new trial; a board that stays unhealthy is flagged again
-        while time.time() < deadline and not self._jaws_ready():
+        while now_s() < deadline and not self._jaws_ready():
             time.sleep(0.02)
         self.jaws.clear_faults()
         with self._lock:
             self._faults.clear()
         self._label = (None, None)
         self._n_stale = self._n_sent = 0
+        self._sent_t.clear()
         self._commanded = np.concatenate([self.home_pos_m, [0.0, 0.0]])
         # let every device publish post-reset data before the first observation
-        t_ready = time.time() + max(self.cfg.n_obs_steps * self.control_dt_s, 0.05) + 0.05
+        t_ready = now_s() + max(self.cfg.n_obs_steps * self.control_dt_s, 0.05) + 0.05
         self.wait_until(t_ready)
         return self.get_obs()
 
@@ -383,17 +404,19 @@ class RealCell:
         here = self.robot.get_state()["robot_eef_pos"]
         dist = float(np.linalg.norm(pos_m - here))
         speed = speed_mps or self.cfg.home_speed_mps
-        now = time.time()
+        now = now_s()
         times = now + self.cfg.lead_s + np.linspace(0, dist / speed, max(2, int(dist / 0.01)))
         path = here + (pos_m - here) * np.linspace(0, 1, len(times))[:, None]
         jaws = np.tile(self._commanded[JAWS], (len(times), 1))
         self.exec_actions(np.concatenate([path, jaws], axis=1), times)
-        deadline = time.time() + dist / speed + timeout_s
-        while time.time() < deadline:
+        deadline = now_s() + dist / speed + timeout_s
+        while now_s() < deadline:
             if np.linalg.norm(self.robot.get_state()["robot_eef_pos"] - pos_m) < tol_m \
                     and len(self._schedule) == 0:
                 return True
-            if self.faults() & {FAULT_PROTECTIVE_STOP, FAULT_CONTROLLER}:
+            st = self.robot.get_state()  # the arm's state now, not what this trial latched
+            if not self.robot.alive or int(st["fault_bits"]) or int(st["status"]) & (
+                    STATUS_NEEDS_HOME | STATUS_PROTECTIVE_STOP):
                 return False
             time.sleep(0.02)
         log.warning("real cell: did not reach %s within %.0f s", np.round(pos_m, 3), timeout_s)
@@ -407,22 +430,93 @@ class RealCell:
         """The operator's verdict on the current trial (the real cell cannot see success)."""
         self._label = (success, failure_reason)
 
+    # ------------------------------------------------------------------ operator actions
+    def robot_line(self) -> str:
+        """The robot's state in one line a person can act on (``ok`` when it can servo)."""
+        if self.robot is None:
+            return "robot not started"
+        if not self.robot.alive:
+            return "FAULT controller_exited -> restart the session"
+        return describe_state(self.robot.get_state(), self.robot.cfg)
+
+    def needs_home(self) -> bool:
+        return bool(int(self.robot.get_state()["status"]) & STATUS_NEEDS_HOME)
+
+    def require_ready(self) -> None:
+        """Raise :class:`CellNotReady` (one line: what to do) unless the arm can servo."""
+        st = self.robot.get_state()
+        if not self.robot.alive or int(st["fault_bits"]) or int(st["status"]) & (
+                STATUS_NEEDS_HOME | STATUS_HOMING):
+            raise CellNotReady(self.robot_line())
+
+    def home(self, timeout_s: float = 120.0) -> tuple[bool, str]:
+        """Slow move to the home pose, after the operator confirmed the path is clear.
+
+        With ``ur10e.home_joints_rad`` set: a joint-space ``moveJ`` there (the only way out of a
+        needs-home state); otherwise a slow straight servo move to ``home_pos_m`` (only when the
+        arm may servo). Returns (reached, one line for the operator)."""
+        self._schedule.clear()
+        if self.robot.cfg.home_joints_rad is not None and self.sim is None:
+            self.robot.home()
+            deadline = now_s() + timeout_s
+            time.sleep(0.1)  # the controller takes the command on its next cycle
+            while now_s() < deadline:
+                st = self.robot.get_state()
+                if not int(st["status"]) & STATUS_HOMING:
+                    break
+                time.sleep(0.05)
+            st = self.robot.get_state()
+            ok = not int(st["status"]) & (STATUS_HOMING | STATUS_NEEDS_HOME) and not int(
+                st["fault_bits"])
+            return ok, ("homed" if ok else f"homing failed: {self.robot_line()}")
+        if self.needs_home():
+            return False, ("the arm needs homing and ur10e.home_joints_rad is not set: move it "
+                           "inside the workspace, tool down, with the pendant")
+        ok = self.move_to(self.home_pos_m, timeout_s=timeout_s)
+        return ok, ("at home" if ok else f"did not reach home: {self.robot_line()}")
+
+    def recover(self, timeout_s: float | None = None) -> tuple[bool, str]:
+        """Operator-confirmed recovery of latched robot faults (see the controller), and of the
+        jaw board's; returns (recovered, one line for the operator)."""
+        self._schedule.clear()
+        self.robot.recover()
+        cfg = self.robot.cfg
+        wait = timeout_s if timeout_s is not None else (
+            cfg.protective_stop_unlock_delay_s + cfg.recover_timeout_s + 1.0)
+        deadline = now_s() + wait
+        time.sleep(0.1)
+        while now_s() < deadline:
+            if not self.robot.alive:
+                break
+            st = self.robot.get_state()
+            if not int(st["fault_bits"]) and not int(st["status"]) & STATUS_PROTECTIVE_STOP:
+                self.jaws.clear_faults()
+                with self._lock:
+                    self._faults -= ROBOT_FAULTS
+                return True, "recovered: " + self.robot_line()
+            time.sleep(0.05)
+        return False, "NOT recovered: " + self.robot_line()
+
     def recover_protective_stop(self) -> None:
-        self.robot.recover_protective_stop()
+        self.robot.recover()
 
     def info(self) -> dict[str, Any]:
         success, reason = self._label
         faults = sorted(self.faults())
         s = self.robot.get_state() if self.robot is not None and self.robot.state_ring.count \
             else None
+        sent = np.asarray(self._sent_t)
+        gaps = np.diff(sent) if len(sent) > 1 else np.zeros(0)
         out = dict(success=success, failure_reason=reason, faults=faults, flagged=bool(faults),
                    n_stale_actions=self._n_stale, n_sent_targets=self._n_sent,
+                   max_target_gap_s=float(gaps.max()) if len(gaps) else None,
                    robot=self.cfg.robot)
         if s is not None:
             out.update(robot_status=int(s["status"]), n_rejected_targets=int(s["n_rejected"]),
                        n_step_limited=int(s["n_step_limited"]),
                        n_box_clamped=int(s["n_box_clamped"]),
-                       watchdog_hold=bool(int(s["status"]) & STATUS_WATCHDOG_HOLD))
+                       watchdog_hold=bool(int(s["status"]) & STATUS_WATCHDOG_HOLD),
+                       robot_state=self.robot_line())
         if self.sim is not None:
             out["sim_info"] = self.sim.info()
         return out

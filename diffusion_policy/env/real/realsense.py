@@ -1,7 +1,8 @@
 """One process per camera: RealSense colour (or the sim cell's renders) into a shared-memory ring.
 
-Each record is the frame resized to the training resolution, its capture time in the host's
-wall clock (RealSense global time, so the three cameras and the robot share one clock), the
+Each record is the frame resized to the training resolution, its capture time on the host's
+monotonic clock (RealSense global time moved onto it, so the three cameras and the robot share
+one clock), the
 device frame number (gaps = dropped frames) and the time it reached the host. A full-resolution
 MP4 can be written alongside, in the camera process. Readers never wait on a camera: staleness
 and drops are judged from the ring (:meth:`CameraProcess.health`).
@@ -20,6 +21,7 @@ import numpy as np
 
 from diffusion_policy.common.shm_ring import (RingHandle, SharedCommandQueue, SharedRing,
                                               make_specs)
+from diffusion_policy.env.real import clock
 from diffusion_policy.env.real.process_utils import ParentWatch, StopOnSignal, die_with_parent
 
 log = logging.getLogger("chicgrasp.camera")
@@ -104,9 +106,10 @@ class RealSenseSource:
         if not color:
             return None
         if color.get_frame_timestamp_domain() == self.rs.timestamp_domain.global_time:
-            t = color.get_timestamp() / 1000.0  # ms in the host clock domain
+            # ms on the host's wall clock: moved onto the monotonic clock the cell runs on
+            t = clock.wall_to_monotonic(color.get_timestamp() / 1000.0)
         else:  # hardware clock only: fall back to the arrival time
-            t = time.time()
+            t = clock.now_s()
         return np.asanyarray(color.get_data()).copy(), t, int(color.get_frame_number())
 
     def close(self) -> None:
@@ -116,7 +119,7 @@ class RealSenseSource:
 
 
 class SimFrameSource:
-    """Frames the sim hardware renders for one camera (same timestamps: wall clock)."""
+    """Frames the sim hardware renders for one camera (same timestamps: the monotonic clock)."""
 
     def __init__(self, handle: RingHandle):
         self.handle = handle
@@ -195,7 +198,7 @@ def _camera_main(cfg: CameraConfig, source: FrameSource, ring_h, cmd_h, ready, e
                 continue
             rgb, t, idx = got
             ring.put({"rgb": _resize(rgb, cfg.obs_hw), "timestamp": t, "frame_index": idx,
-                      "receive_time": time.time()})
+                      "receive_time": clock.now_s()})
             if video is not None:
                 video.add(rgb)
     except Exception as e:
@@ -258,7 +261,7 @@ class CameraProcess:
     def health(self, now_s: float | None = None, window: int = 30) -> dict:
         """``age_s`` of the newest frame, ``stale`` (older than ``stale_after_s``), ``dropped``
         (frame-number gaps over the last ``window`` frames)."""
-        now_s = time.time() if now_s is None else now_s
+        now_s = clock.now_s() if now_s is None else now_s
         if self.ring.count == 0:
             return {"age_s": float("inf"), "stale": True, "dropped": 0}
         f = self.ring.get_last_k(min(window, self.ring.capacity - 1),

@@ -30,7 +30,7 @@ from diffusion_policy.env.real.ur10e_controller import (SIM_STATE_SPECS, SIM_TAR
 log = logging.getLogger("chicgrasp.sim_hardware")
 
 SIM_STOP, SIM_RESET, SIM_PULL_CABLE, SIM_PLUG_CABLE, SIM_STALL_CAMERA, SIM_RESUME_CAMERA, \
-    SIM_COLLISION, SIM_INFO = range(8)
+    SIM_COLLISION, SIM_INFO, SIM_STOP_PROGRAM = range(9)
 SIM_CMD_SPECS = make_specs({"cmd": np.int64(0), "arg": np.int64(0), "seed": np.int64(-1),
                             "text": np.zeros((), "S64")})
 
@@ -91,9 +91,10 @@ class _SimServer:
                                           link_path=os.path.join(self.link_dir, "ttyJAWS")).start()
         self.stalled: set[str] = set()
         self.protective_since: float | None = None
-        self.unlock_seq = 0
+        self.program_running = True  # the sim arm's "control script": stopped, it holds still
+        self.unlock_seq = self.restart_seq = 0
         self.target = self.cell.get_obs()["robot_eef_pos"][-1].astype(np.float64)
-        self.wall0 = time.time() - self.cell.now()
+        self.wall0 = time.monotonic() - self.cell.now()
         self.frame_index = 0
         self.max_lag_s = 0.0
         self.slip_s = 0.0
@@ -115,7 +116,8 @@ class _SimServer:
         self.state.put({"robot_joint_pos": obs["robot_joint_pos"][-1],
                         "robot_eef_pos": obs["robot_eef_pos"][-1], "sim_time_s": self.cell.now(),
                         "timestamp": t_wall,
-                        "protective_stopped": int(self.protective_since is not None)})
+                        "protective_stopped": int(self.protective_since is not None),
+                        "program_running": int(self.program_running)})
         for key, ring in self.cams.items():
             if key not in self.stalled:
                 ring.put({"rgb": obs[key][-1], "timestamp": t_wall,
@@ -131,8 +133,9 @@ class _SimServer:
             if code == SIM_RESET:
                 opts = {"exemplar": text} if text else {}
                 self.cell.reset(seed=None if seed < 0 else int(seed), **opts)
-                self.wall0 = time.time() - self.cell.now()
+                self.wall0 = time.monotonic() - self.cell.now()
                 self.protective_since = None
+                self.program_running = True
                 self.publish()
                 self.replies.put(("reset", {"exemplar": self.cell.exemplar}))
             elif code == SIM_PULL_CABLE:
@@ -145,6 +148,10 @@ class _SimServer:
                 self.stalled.discard(text)
             elif code == SIM_COLLISION:
                 self._protective_stop("injected collision")
+            elif code == SIM_STOP_PROGRAM:
+                if self.program_running:
+                    self.program_running = False
+                    log.warning("sim UR10e: control program stopped (injected pendant stop)")
             elif code == SIM_INFO:
                 info = self.cell.info()
                 info["max_lag_s"] = self.max_lag_s
@@ -165,14 +172,18 @@ class _SimServer:
                 if (self.protective_since is not None
                         and time.monotonic() - self.protective_since >= self.cfg.unlock_delay_s):
                     self.protective_since = None
-            if self.protective_since is None:
+            if int(t["restart_seq"]) != self.restart_seq:
+                self.restart_seq = int(t["restart_seq"])
+                if self.protective_since is None:
+                    self.program_running = True  # a re-uploaded script
+            if self.protective_since is None and self.program_running:
                 self.target = t["pos"].astype(np.float64)
         eef = self.cell.get_obs()["robot_eef_pos"][-1]
         if self.protective_since is None and np.linalg.norm(self.target - eef) > \
                 self.cfg.tracking_stop_m:
             self._protective_stop(f"target {np.round(self.target, 3)} is "
                                   f"{np.linalg.norm(self.target - eef):.2f} m from the TCP")
-        if self.protective_since is not None:
+        if self.protective_since is not None or not self.program_running:
             self.target = eef.astype(np.float64)  # brakes applied where it is
         action = np.concatenate([self.target, self.arduino.valves()]).astype(np.float64)
         self.cell.exec_actions(action[None], np.array([self.cell.now() + self.cell.control_dt_s]))
@@ -184,10 +195,10 @@ class _SimServer:
             if not self.handle_commands():
                 break
             due = self.wall0 + self.cell.now() + dt
-            remaining = due - time.time()
+            remaining = due - time.monotonic()
             if remaining > 0:
                 time.sleep(min(remaining, 0.01))
-                if due - time.time() > 0:
+                if due - time.monotonic() > 0:
                     continue  # re-check commands every 10 ms while waiting
             else:
                 self.max_lag_s = max(self.max_lag_s, -remaining)
@@ -318,6 +329,11 @@ class SimHardware:
     def collide(self) -> None:
         """Bump the simulated arm: the sim UR10e goes into a protective stop."""
         self._send(SIM_COLLISION)
+
+    def stop_program(self) -> None:
+        """Someone presses stop on the pendant: the arm's control program ends (it holds still)
+        until the controller re-uploads it during an operator's recovery."""
+        self._send(SIM_STOP_PROGRAM)
 
     def stop(self, timeout_s: float = 10.0) -> None:
         if self.process.is_alive():
