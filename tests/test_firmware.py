@@ -1,5 +1,6 @@
-"""Jaw-valve firmware: the protocol header's host unit tests, the real sketch run under a host shim,
-a Cortex-M4 compile check, and byte-for-byte agreement of the Python fake board with the header."""
+"""Jaw-valve firmware: the protocol header's host unit tests, the real sketch run under a host shim
+for each board (watchdogs, non-blocking replies), Cortex-M4 compile checks, the sketch's refusal of
+reset baud rates, and byte-for-byte agreement of the Python fake board with the header."""
 from __future__ import annotations
 
 import random
@@ -43,23 +44,49 @@ def test_protocol_header_unit_tests(tmp_path):
     assert "0 failures" in res.stdout
 
 
+# The two boards as the core builds them (boards.txt build.defines): the WiFi board's NO_USB makes
+# Serial the UART to its USB bridge instead of USB CDC.
+BOARDS = {"minima": ["-DARDUINO_UNOR4_MINIMA"], "wifi": ["-DARDUINO_UNOR4_WIFI", "-DNO_USB"]}
+
+
 @needs_gxx
-def test_sketch_drives_pins_under_host_shim(tmp_path):
+@pytest.mark.parametrize("board", sorted(BOARDS))
+def test_sketch_under_host_shim(tmp_path, board):
+    """Pins, protocol watchdog, replies that never stall loop(), the MCU watchdog's resets."""
     exe = _build(tmp_path, "test_sketch", [TEST_DIR / "test_sketch.cpp"],
-                 ["-I", str(TEST_DIR / "arduino_shim")])
-    res = subprocess.run([exe], capture_output=True, text=True, timeout=30)
+                 ["-I", str(TEST_DIR / "arduino_shim"), *BOARDS[board]])
+    res = subprocess.run([exe], capture_output=True, text=True, timeout=60)
     assert res.returncode == 0, res.stdout + res.stderr
-    assert "0 failures" in res.stdout
+    assert " 0 failures" in res.stdout
+
+
+@needs_gxx
+@pytest.mark.parametrize("baud", [1200, 2400])
+def test_sketch_refuses_reset_baud_rate(tmp_path, baud):
+    sketch = (FIRMWARE / "jaw_valves.ino").read_text()
+    setting = "const unsigned long SERIAL_BAUD = 115200;"
+    assert setting in sketch
+    copy = tmp_path / "jaw_valves.cpp"
+    copy.write_text(sketch.replace(setting, f"const unsigned long SERIAL_BAUD = {baud};"))
+    cmd = [GXX, *CXXFLAGS, "-fsyntax-only", "-I", str(TEST_DIR / "arduino_shim"),
+           "-I", str(FIRMWARE), str(copy)]
+    res = subprocess.run(cmd, capture_output=True, text=True)
+    assert res.returncode != 0, f"the sketch compiled with SERIAL_BAUD = {baud}"
+    assert "SERIAL_BAUD" in res.stderr and "use 115200" in res.stderr, res.stderr
 
 
 @pytest.mark.skipif(ARM_GXX is None,
                     reason="arm-none-eabi-g++ not installed (scripts/install_system_deps.sh "
                            "installs it: apt-get install gcc-arm-none-eabi "
                            "libnewlib-arm-none-eabi)")
-def test_protocol_compiles_for_cortex_m4(tmp_path):
+@pytest.mark.parametrize("board", sorted(BOARDS))
+def test_sketch_compiles_for_cortex_m4(tmp_path, board):
+    """The sketch and header with the core's flags, against declarations of the core's API."""
     flags = ["-mcpu=cortex-m4", "-mthumb", "-mfloat-abi=hard", "-mfpu=fpv4-sp-d16",
-             "-std=gnu++17", "-Os", "-fno-exceptions", "-fno-rtti", "-Wall", "-Wextra", "-Werror"]
-    cmd = [ARM_GXX, *flags, "-c", str(TEST_DIR / "arm_check.cpp"), "-o", str(tmp_path / "a.o")]
+             "-std=gnu++17", "-Os", "-fno-exceptions", "-fno-rtti", "-fsigned-char",
+             "-Wall", "-Wextra", "-Werror", *BOARDS[board]]
+    cmd = [ARM_GXX, *flags, "-I", str(TEST_DIR / "arm_core"), "-c", str(TEST_DIR / "arm_check.cpp"),
+           "-o", str(tmp_path / "a.o")]
     res = subprocess.run(cmd, capture_output=True, text=True)
     assert res.returncode == 0, res.stderr
 

@@ -4,8 +4,8 @@
 checks the banner's protocol version, sends jaw commands with acknowledgements, timeouts and
 retries, keeps the board's watchdog fed with heartbeats, reconnects after a cable pull and reads the
 applied valve state back as the ``jaw_state`` observation. Callers never touch the port, so no call
-blocks a control loop longer than its stated bound. It never opens a port at 1200 baud (that rate
-resets an Uno R4 into its bootloader).
+blocks a control loop longer than its stated bound. It never opens a port at 1200 or 2400 baud
+(``RESET_BAUDRATES``: rates at which an Uno R4 resets into a bootloader instead of talking).
 """
 from __future__ import annotations
 
@@ -26,6 +26,15 @@ _READ_WAIT_S = 0.002  # the I/O thread's poll period; set once (changing it re-c
 UNO_R4_USB_IDS: tuple[tuple[int, int], ...] = ((0x2341, 0x0069), (0x2341, 0x1002),
                                                 (0x2341, 0x006D))
 SETUP_HINT = "see firmware/jaw_valves/README.md (udev rule, dialout group, flashing)"
+# Opening the port at these rates resets the board instead of talking to it: at 1200 the Minima's
+# USB serial (the core's 1200-baud touch) and the WiFi board's USB bridge restart the RA4M1 in its
+# bootloader; at 2400 the WiFi board's bridge restarts it in the chip's ROM boot mode, where it
+# stays until the board is power-cycled. On the WiFi board any other rate becomes the rate of the
+# bridge's UART to the sketch, so it must be the sketch's SERIAL_BAUD (115200).
+RESET_BAUDRATES: dict[int, str] = {
+    1200: "resets an Uno R4 (Minima or WiFi) into its bootloader",
+    2400: "resets an Uno R4 WiFi into its ROM bootloader (its USB bridge's reset rate)",
+}
 
 log = logging.getLogger(__name__)
 
@@ -106,6 +115,14 @@ def find_port(usb_ids: Sequence[tuple[int, int]] = UNO_R4_USB_IDS,
                    f"{SETUP_HINT}")
 
 
+def check_baudrate(baudrate: int) -> int:
+    """``baudrate`` as an int; ``ValueError`` for a rate in ``RESET_BAUDRATES``."""
+    why = RESET_BAUDRATES.get(int(baudrate))
+    if why is not None:
+        raise ValueError(f"baudrate={baudrate} {why}: use {BAUDRATE}")
+    return int(baudrate)
+
+
 def _parse_banner(line: str) -> dict[str, str]:
     fields = dict(tok.split("=", 1) for tok in line.split()[1:] if "=" in tok)
     if line.split()[:1] != ["JAWS"] or "proto" not in fields:
@@ -140,13 +157,11 @@ class SerialJaws:
                  ack_timeout_s: float = 0.05, retries: int = 2, heartbeat_s: float = 0.1,
                  link_timeout_s: float = 0.5, reconnect_s: float = 0.25,
                  handshake_timeout_s: float = 1.0, clock: Callable[[], float] = time.monotonic):
-        if baudrate == 1200:
-            raise ValueError("baudrate=1200 resets an Uno R4 into its bootloader: use 115200")
+        self.baudrate = baudrate  # refuses the reset rates, here and on any later assignment
         if heartbeat_s >= link_timeout_s:
             raise ValueError(f"heartbeat_s={heartbeat_s} must be below link_timeout_s="
                              f"{link_timeout_s}")
         self.port, self.serial_number, self.usb_ids = port, serial_number, tuple(usb_ids)
-        self.baudrate = baudrate
         self.ack_timeout_s, self.retries = ack_timeout_s, int(retries)
         self.heartbeat_s, self.link_timeout_s = heartbeat_s, link_timeout_s
         self.reconnect_s, self.handshake_timeout_s = reconnect_s, handshake_timeout_s
@@ -172,6 +187,14 @@ class SerialJaws:
         self._pending: dict | None = None  # the J in flight: seq, jaws, request id, sent_s, tries
         self._last_tx_s = self._last_rx_s = 0.0
         self._next_connect_s = 0.0
+
+    @property
+    def baudrate(self) -> int:
+        return self._baudrate
+
+    @baudrate.setter
+    def baudrate(self, value: int) -> None:
+        self._baudrate = check_baudrate(value)
 
     # ---- public API ----------------------------------------------------------------------------
     def start(self) -> "SerialJaws":
@@ -275,11 +298,12 @@ class SerialJaws:
     def _open(self):
         import serial
 
+        baudrate = check_baudrate(self._baudrate)  # every (re)connect opens through here
         port = self.port if self.port is not None else find_port(self.usb_ids, self.serial_number)
         try:
             # exclusive: a second process (a serial monitor, a stale demo) must not share the board.
             # pyserial raises DTR on open: the R4's USB serial only passes bytes to the sketch then.
-            ser = serial.Serial(port, self.baudrate, timeout=_READ_WAIT_S, write_timeout=0.05,
+            ser = serial.Serial(port, baudrate, timeout=_READ_WAIT_S, write_timeout=0.05,
                                 exclusive=True)
         except serial.SerialException as e:
             hint = "; add your user to the dialout group" if "ermission" in str(e) else ""

@@ -1,11 +1,5 @@
-// Cross-compile check for the board's Cortex-M4 (arm-none-eabi-g++): the protocol header must build
-// with the embedded flags the Arduino Renesas core uses (no exceptions, no RTTI, -Os).
-#include "../jaw_protocol.h"
-
-static jaw::Protocol protocol(jaw::Config{jaw::SafeState::Hold, 500});
-static char reply[jaw::kReplyCap];
-
-extern "C" unsigned jaw_step(char c, unsigned now_ms) {
-  return static_cast<unsigned>(protocol.tick(now_ms, reply, sizeof(reply)) +
-                               protocol.on_byte(c, now_ms, reply, sizeof(reply)));
-}
+// Cross-compile check for the board's Cortex-M4 (arm-none-eabi-g++): the sketch, protocol header
+// included, must build with the embedded flags the Arduino Renesas core uses (no exceptions, no
+// RTTI, -Os) against the core's declarations in arm_core/; once as is (Minima, USB CDC serial) and
+// once with -DNO_USB (WiFi, UART serial). Compiled, not linked: the core itself is not here.
+#include "../jaw_valves.ino"
