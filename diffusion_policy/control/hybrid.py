@@ -294,11 +294,12 @@ class TimedPick:
         return n_pick, fired, last_action
 
     def _steps_per_inference(self, n_chunk: int) -> int:
-        """Observe again early enough that the next chunk arrives before this one runs out:
-        the configured count, or the chunk less the recent worst inference time and one step."""
+        """Observe again early enough that the next chunk arrives before this one runs out: the
+        configured count, or the chunk less 1.5x the worst of the last 10 inference times (a
+        margin for a busy host) and one step."""
         if self.cfg.steps_per_inference is not None:
             return int(self.cfg.steps_per_inference)
-        worst = max(self.inference_s[-5:]) + self.cfg.action_exec_latency_s
+        worst = 1.5 * max(self.inference_s[-10:]) + self.cfg.action_exec_latency_s
         return max(1, n_chunk - int(np.ceil(worst / self.dt)) - 1)
 
     def summary(self) -> dict:
