@@ -140,7 +140,9 @@ class RealCell:
         self._label: tuple[bool | None, str | None] = (None, None)
         self._n_stale = 0
         self._n_sent = 0
-        self._sent_t: collections.deque = collections.deque(maxlen=4096)  # targets' stamps
+        # stamps of the targets the arm follows: a target sent later with an earlier stamp replaces
+        # the ones after it in the controller's path, as it does here
+        self._path_t: collections.deque = collections.deque(maxlen=4096)
         self._commanded = np.zeros(5)
         self._feeder: threading.Thread | None = None
         self._stop = threading.Event()
@@ -250,7 +252,9 @@ class RealCell:
                         continue
                     self.robot.schedule_waypoint(a[POS], t)
                     self._n_sent += 1
-                    self._sent_t.append(float(t))
+                    while self._path_t and self._path_t[-1] >= t:
+                        self._path_t.pop()
+                    self._path_t.append(float(t))
                     self._pending_jaws.append((t, a[JAWS].copy()))
                     last_keepalive = now
                 if now - last_keepalive > 0.05:
@@ -386,7 +390,7 @@ class RealCell:
             self._faults.clear()
         self._label = (None, None)
         self._n_stale = self._n_sent = 0
-        self._sent_t.clear()
+        self._path_t.clear()
         self._commanded = np.concatenate([self.home_pos_m, [0.0, 0.0]])
         # let every device publish post-reset data before the first observation
         t_ready = now_s() + max(self.cfg.n_obs_steps * self.control_dt_s, 0.05) + 0.05
@@ -505,8 +509,8 @@ class RealCell:
         faults = sorted(self.faults())
         s = self.robot.get_state() if self.robot is not None and self.robot.state_ring.count \
             else None
-        sent = np.asarray(self._sent_t)
-        gaps = np.diff(sent) if len(sent) > 1 else np.zeros(0)
+        path = np.asarray(self._path_t)
+        gaps = np.diff(path) if len(path) > 1 else np.zeros(0)
         out = dict(success=success, failure_reason=reason, faults=faults, flagged=bool(faults),
                    n_stale_actions=self._n_stale, n_sent_targets=self._n_sent,
                    max_target_gap_s=float(gaps.max()) if len(gaps) else None,
