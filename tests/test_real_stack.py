@@ -369,12 +369,14 @@ def test_camera_stall_flags_the_episode(sim_cell):
 
 
 def test_protective_stop_is_flagged_and_recovered_on_request(sim_cell):
-    from diffusion_policy.env.real.real_cell import FAULT_PROTECTIVE_STOP
+    from diffusion_policy.env.real.real_cell import FAULT_PROTECTIVE_STOP, CellNotReady
 
     obs = sim_cell.reset(seed=8)
     p = obs["robot_eef_pos"][-1]
     sim_cell.sim.collide()
     assert _wait_for(lambda: FAULT_PROTECTIVE_STOP in sim_cell.faults(), 5.0)
+    with pytest.raises(CellNotReady, match="FAULT protective_stop"):  # no new trial on a fault
+        sim_cell.reset(seed=8)
     t = sim_cell.now()
     sim_cell.exec_actions(np.array([[p[0], p[1] + 0.1, p[2], 0, 0]]), [t + 0.3])
     time.sleep(1.0)
@@ -613,6 +615,54 @@ def test_eval_real_prompt_ends_when_the_key_script_runs_out():
     assert eval_real._wait_key(keys, StatusLine(), start, "start?", pending) is None
     assert time.monotonic() - t0 < 1.0
     assert [e.label for e in pending] == ["one_leg_only"]  # a label typed ahead is kept
+
+
+def test_eval_real_waits_for_the_operator_to_home_or_recover_before_a_trial():
+    """An arm that is not ready is never started on: the prompt says why, h homes, r recovers,
+    q quits; nothing is done without a key."""
+    from diffusion_policy.env.real.keyboard import ScriptedKeys
+    from diffusion_policy.env.real.real_cell import CellNotReady
+    from diffusion_policy.env.real.session import StatusLine
+    from diffusion_policy.scripts import eval_real
+
+    class Cell:
+        def __init__(self, problem):
+            self.problem, self.calls = problem, []
+
+        def require_ready(self):
+            if self.problem:
+                raise CellNotReady(self.problem)
+
+        def home(self):
+            self.calls.append("home")
+            self.problem = None
+            return True, "homed"
+
+        def recover(self):
+            self.calls.append("recover")
+            self.problem = None
+            return True, "recovered: ok"
+
+    class Status(StatusLine):
+        def __init__(self):
+            super().__init__()
+            self.said = []
+
+        def say(self, text):
+            self.said.append(text)
+
+    for key, problem, call in (("h", "NEEDS HOME (orientation; off by 180 deg)", "home"),
+                               ("r", "FAULT program_stopped -> ...", "recover")):
+        cell, status = Cell(problem), Status()
+        keys = ScriptedKeys([(0.3, key)]).start()
+        assert eval_real.make_ready(cell, keys, status, [])
+        assert cell.calls == [call] and any(problem in m for m in status.said)
+    cell = Cell("NEEDS HOME (outside_workspace; off by 0 deg)")
+    assert not eval_real.make_ready(cell, ScriptedKeys([(0.1, "q")]).start(), Status(), [])
+    assert cell.calls == []  # quit: nothing moved
+    cell = Cell("NEEDS HOME (orientation; off by 90 deg)")  # auto_recover never homes by itself
+    assert not eval_real.make_ready(cell, ScriptedKeys([]).start(), Status(), [], auto_recover=True)
+    assert cell.calls == []
 
 
 def test_eval_real_protective_stop_aborts_the_trial_and_logs_it(tmp_path, sim_cell):

@@ -29,6 +29,7 @@ from diffusion_policy.env.base import RGB_KEYS
 from diffusion_policy.env.real.realsense import (CameraConfig, CameraProcess, RealSenseSource,
                                                  SimFrameSource)
 from diffusion_policy.env.real.clock import now_s
+from diffusion_policy.env.real.process_utils import RateLimitedLog
 from diffusion_policy.env.real.ur10e_controller import (FAULTS, STATUS_HOMING, STATUS_NEEDS_HOME,
                                                         STATUS_PROTECTIVE_STOP,
                                                         STATUS_WATCHDOG_HOLD, RobotConfig,
@@ -148,6 +149,7 @@ class RealCell:
         self._stop = threading.Event()
         self._lock = threading.Lock()
         self.abort_on_faults: set[str] = set()  # eval: faults that end a trial at once
+        self._logs = RateLimitedLog(log, 5.0)  # the feeder runs at 100 Hz: never a log flood
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> "RealCell":
@@ -268,7 +270,7 @@ class RealCell:
                 self._jaw_hist.append((now, st.as_obs()))
                 self._check_faults(now, st)
             except Exception as e:  # never let the feeder die silently
-                log.error("real cell feeder: %s", e)
+                self._logs.error("feeder", "real cell feeder: %s", e)
                 with self._lock:
                     self._faults.add(f"feeder_error:{type(e).__name__}")
 
