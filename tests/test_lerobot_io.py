@@ -12,6 +12,7 @@ On the 64x64 sim demos (sharper colour edges) the same settings give MAE 4.6-5.1
 """
 import hashlib
 import json
+import os
 from pathlib import Path
 
 import numpy as np
@@ -79,6 +80,30 @@ def _meta(e: int) -> dict:
 def _tree_hash(path: Path) -> dict:
     return {str(p.relative_to(path)): hashlib.sha256(p.read_bytes()).hexdigest()
             for p in sorted(path.rglob("*")) if p.is_file()}
+
+
+@pytest.fixture(autouse=True)
+def _scheduling_restored():
+    """LeRobot's own writer (the library tests) opens SVT-AV1 encoders, which switch the calling
+    thread to SCHED_FIFO where they may: no later test may inherit that."""
+    if not hasattr(os, "sched_getscheduler"):
+        yield
+        return
+    policy, param = os.sched_getscheduler(0), os.sched_getparam(0)
+    yield
+    os.sched_setscheduler(0, policy, param)
+
+
+def test_export_leaves_the_callers_scheduling_policy_alone(tmp_path):
+    """Where SVT-AV1 may raise the encoding thread to SCHED_FIFO (as root), the export puts the
+    caller's policy back: a dataset export must not leave a process running real-time."""
+    if not hasattr(os, "sched_getscheduler"):
+        pytest.skip("no Linux scheduler")
+    before = os.sched_getscheduler(0), os.sched_getparam(0)
+    rb = ReplayBuffer.create_empty_zarr(tmp_path / "s.zarr")
+    rb.add_episode(_episode(0, 6, np.random.default_rng(0)), _meta(0))
+    export_lerobot(tmp_path / "s.zarr", tmp_path / "out", progress=False)
+    assert (os.sched_getscheduler(0), os.sched_getparam(0)) == before
 
 
 @pytest.fixture(scope="module")

@@ -48,6 +48,7 @@ end; the source is only read.
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import re
@@ -397,8 +398,29 @@ def _publish(tmp: Path, out: Path) -> None:
             old.unlink()
 
 
+@contextlib.contextmanager
+def _keep_scheduling():
+    """SVT-AV1 switches the thread that opens an encoder to SCHED_FIFO when it may (as root): put
+    the caller's policy back afterwards, or a dataset export leaves the process real-time."""
+    if not hasattr(os, "sched_getscheduler"):
+        yield
+        return
+    policy, param = os.sched_getscheduler(0), os.sched_getparam(0)
+    try:
+        yield
+    finally:
+        if os.sched_getscheduler(0) != policy or os.sched_getparam(0) != param:
+            os.sched_setscheduler(0, policy, param)
+
+
 def _encode_video(frames: np.ndarray, path: Path, fps: int, vcodec: str, crf, pix_fmt: str,
                   where: str) -> None:
+    with _keep_scheduling():
+        _encode_video_frames(frames, path, fps, vcodec, crf, pix_fmt, where)
+
+
+def _encode_video_frames(frames: np.ndarray, path: Path, fps: int, vcodec: str, crf, pix_fmt: str,
+                         where: str) -> None:
     av, _, _ = _deps()
     os.environ.setdefault("SVT_LOG", "1")  # SVT-AV1 prints a banner per encoder otherwise
     opts = {"g": str(DEFAULT_GOP)}
