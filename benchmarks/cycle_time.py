@@ -83,6 +83,19 @@ def rehang_phases(grasp_pos, rehang_cfg) -> dict[str, float]:
             "withdraw": ends["withdraw"] - ends["release"]}
 
 
+def rehang_joint_check(grasp_pos, rehang_cfg) -> dict[str, float]:
+    """The largest joint speed and acceleration the rehang commands, as fractions of the UR10e
+    limits: its path sampled every 10 ms and solved in joint space."""
+    from diffusion_policy.action import RehangTrajectory
+    from diffusion_policy.control.trajectory import MotionLimits, check_joint_limits
+
+    traj = RehangTrajectory(grasp_pos, rehang_cfg)
+    t = np.arange(0.0, traj.duration_s, 0.01)
+    chk = check_joint_limits(t, traj.at(t)[:, :3], MotionLimits(
+        joint_accel_rad_s2=(rehang_cfg.joint_accel_rad_s2,) * 6))
+    return {"joint_speed_frac": chk.max_speed_frac, "joint_accel_frac": chk.max_accel_frac}
+
+
 def episode_timing(record: dict, actions: np.ndarray, dt: float, rehang_cfg, near_m: float) -> dict:
     out = {"exemplar": record["exemplar"], "seed": int(record["seed"]),
            "success": bool(record.get("success")), "failure_reason": record.get("failure_reason"),
@@ -91,6 +104,7 @@ def episode_timing(record: dict, actions: np.ndarray, dt: float, rehang_cfg, nea
     if out["stable_grasp"] and record.get("grasp_pos") is not None and len(actions):
         out.update(pick_phases(actions, dt, near_m))
         out.update(rehang_phases(record["grasp_pos"], rehang_cfg))
+        out.update(rehang_joint_check(record["grasp_pos"], rehang_cfg))
         out["rehang_s"] = sum(out[p] for p in REHANG_PHASES)
         out["cycle_s"] = out["pick_s"] + out["rehang_s"]
     return out
@@ -113,8 +127,24 @@ def summarize(timings: list[dict]) -> dict:
         for p in PICK_PHASES + REHANG_PHASES + AFTER_PHASES:
             v = np.array([t[p] for t in ok])
             row[f"median_{p}_s"] = float(np.median(v)) if len(v) else None
+        for key in ("joint_speed_frac", "joint_accel_frac"):  # every rehang played, not only wins
+            v = [t[key] for t in ts if key in t]
+            row[f"max_{key}"] = float(max(v)) if v else None
         out[name] = row
     return out
+
+
+def cell_overrides(items) -> dict:
+    """``--cell key=value`` pairs (dotted keys, YAML values) as a nested sim cell config."""
+    from omegaconf import OmegaConf
+
+    if not items:
+        return {}
+    try:
+        return OmegaConf.to_container(OmegaConf.from_dotlist(list(items)), resolve=True)
+    except Exception as e:  # noqa: BLE001 - one line naming the flag
+        raise SystemExit(f"error: --cell {' '.join(items)}: {e}; use key=value, e.g. "
+                         "--cell rehang.profile=timed --cell max_step_m=0.1") from None
 
 
 def run_agent(target: str, args) -> tuple[str, list[dict], float]:
@@ -124,7 +154,8 @@ def run_agent(target: str, args) -> tuple[str, list[dict], float]:
     from diffusion_policy.env_runner.specs import WorkerSpec
     from tqdm import tqdm
 
-    runner = SimRunner(exemplars=args.exemplars, n_episodes_per_exemplar=args.n, seed_set=args.seeds,
+    runner = SimRunner(cell=cell_overrides(args.cell), exemplars=args.exemplars,
+                       n_episodes_per_exemplar=args.n, seed_set=args.seeds,
                        seed=args.seed, n_workers=args.workers, progress=False,
                        controller={"max_pick_time_s": args.max_pick_time})
     agent = runner.agent_spec(target)
@@ -190,6 +221,9 @@ def main(argv=None) -> int:
                    help="x-y distance to the grasp point that ends the approach (m)")
     p.add_argument("--out", default=None, help="folder for cycle_time.json and cycle_time.png "
                                                "(default data/outputs/cycle_time/<date>_<time>)")
+    p.add_argument("--cell", action="append", default=[], metavar="KEY=VALUE",
+                   help="sim cell config override, repeatable (e.g. rehang.profile=timed, "
+                        "rehang.swing_period_s=0.9, max_step_m=0.1)")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
     args.exemplars = [e.strip() for e in args.exemplars.split(",") if e.strip()]
@@ -225,6 +259,13 @@ def main(argv=None) -> int:
                   f"{fmt(s['median_pick_s'])}/{fmt(s['p90_pick_s'])} s {fmt(s['median_rehang_s']):>8s} s "
                   f"{fmt(s['median_cycle_s'])}/{fmt(s['p90_cycle_s'])} s  "
                   + " ".join(f"{fmt(s[f'median_{ph}_s']):>8s}" for ph in PICK_PHASES + REHANG_PHASES))
+    for name, r in results.items():
+        a = r["summary"]["all"]
+        if a.get("max_joint_speed_frac") is not None:
+            ok = a["max_joint_speed_frac"] <= 1.0 + 1e-6 and a["max_joint_accel_frac"] <= 1.0 + 1e-6
+            print(f"{name}: every rehang's largest joint speed {100 * a['max_joint_speed_frac']:.0f} % "
+                  f"and acceleration {100 * a['max_joint_accel_frac']:.0f} % of the UR10e limits "
+                  f"-> {'within' if ok else 'EXCEEDED'}")
     for line in verdicts(results):
         print(line)
     plot(results, out / "cycle_time.png")
@@ -232,6 +273,7 @@ def main(argv=None) -> int:
         "command": "python benchmarks/cycle_time.py " + " ".join(sys.argv[1:] if argv is None else argv),
         "commit": source_commit(), "machine": cpu_summary(), "cell_version": CELL_VERSION,
         "seed_set": args.seeds, "n_per_exemplar": args.n, "max_pick_time_s": args.max_pick_time,
+        "cell_overrides": cell_overrides(args.cell),
         "targets": {"expert": TARGETS, "learned": LEARNED_TARGETS},
         "finished_at": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
         "results": results})

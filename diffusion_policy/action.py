@@ -215,8 +215,15 @@ class RehangConfig:
     ``hook_clearance_m``, ``approach`` slides in to ``s + (0, 0, hook_clearance_m)`` (legs in
     the slots, above the plates) and ``hook`` lowers onto ``s``.
 
-    Each segment is a straight line with a rest-to-rest trapezoidal speed profile under
-    ``max_speed_mps`` / ``max_accel_mps2`` (the lift uses ``lift_speed_mps``).
+    ``profile="segments"`` (cell v2): each segment is a straight line with a rest-to-rest
+    trapezoidal speed profile under ``max_speed_mps`` / ``max_accel_mps2`` (the lift uses
+    ``lift_speed_mps``). ``profile="timed"``: lift, retreat, transfer and approach are one move
+    with blended corners (``blend_m`` at the transfer corner, ``entry_blend_m`` before the slots),
+    timed time-optimally under the UR10e's joint speed and acceleration limits and the TCP's
+    (``tcp_speed_mps``, ``tcp_accel_mps2``, ``joint_accel_rad_s2``, all times ``speed_scale``;
+    checked in joint space, ``control/trajectory.py``) and shaped against the carcass's swing
+    (``swing_period_s``: a zero-vibration shaper, so the bird arrives at the slots at rest); the
+    set-down, the dwells and the withdraw follow as in ``segments``.
     """
 
     shackle_pos_m: Sequence[float] = (0.35, -0.45, 0.75)
@@ -231,8 +238,21 @@ class RehangConfig:
     lift_speed_mps: float = 0.08
     max_accel_mps2: float = 0.5
     entry: str = "above"  # "above": legs dropped in from above; "side": slid in, then set down
+    profile: str = "segments"  # segments | timed (see the class docstring)
+    blend_m: float = 0.15  # timed: corner blend at the transfer corner
+    entry_blend_m: float = 0.02  # timed: at the corner before the slots (the legs go in straight)
+    tcp_speed_mps: float = 1.0  # timed: TCP speed limit (the UR10e's is about 1 m/s)
+    tcp_accel_mps2: float = 2.0  # timed: per base axis
+    joint_accel_rad_s2: float = 4.0  # timed: every joint (speeds: the UR10e's published limits)
+    speed_scale: float = 1.0  # timed: (0, 1], every speed (accelerations by its square)
+    swing_period_s: float | None = None  # timed: the hanging carcass's swing period; None: unshaped
 
     def __post_init__(self):
+        if self.profile not in ("segments", "timed"):
+            raise ValueError(f"rehang profile={self.profile!r} is not one of 'segments', 'timed'; "
+                             "set rehang.profile")
+        if not 0 < self.speed_scale <= 1:
+            raise ValueError(f"rehang speed_scale={self.speed_scale}: use (0, 1]")
         if self.entry not in ("above", "side"):
             raise ValueError(f"rehang entry={self.entry!r} is not one of 'above', 'side'; set rehang.entry")
         if self.lift_m < 0.05:
@@ -307,7 +327,66 @@ class RehangTrajectory:
         self.start_jaws = np.asarray(start_jaws, dtype=np.float64)
         self.waypoints = np.concatenate([pos, jaws], axis=1)
         self.names = REHANG_WAYPOINT_NAMES
-        self._segments = self._time_segments()
+        self._timed = self._plan_timed() if cfg.profile == "timed" else None
+        self._segments = self._time_segments() if self._timed is None else None
+
+    def _plan_timed(self):
+        """Dense (10 ms) samples of the timed profile: (times, positions, jaws, waypoint times)."""
+        from diffusion_policy.control.trajectory import MotionLimits, plan_move
+        from diffusion_policy.control.ur10e_kinematics import JOINT_SPEED_LIMITS_RAD_S
+
+        cfg, w = self.config, self.waypoints[:, :3]
+        lim = MotionLimits(cfg.tcp_speed_mps, cfg.tcp_accel_mps2, tuple(JOINT_SPEED_LIMITS_RAD_S),
+                           (cfg.joint_accel_rad_s2,) * 6, cfg.speed_scale)
+        # grasp -> lift -> retreat -> transfer -> approach in one move; lift and retreat are on
+        # one vertical line, so the blends are at the transfer corner and before the slots
+        main = plan_move(np.concatenate([self.grasp_pos[None], w[:4]]), lim,
+                         [0.0, cfg.blend_m, cfg.entry_blend_m], cfg.swing_period_s)
+        hook = plan_move(w[3:5], lim, q_seed=main.q_end)
+        withdraw = plan_move(w[5:7], lim, q_seed=hook.q_end)
+        dt = 0.01
+        parts_t, parts_p, parts_j = [], [], []
+        t0 = 0.0
+
+        def add(move, jaws, hold_s=0.0):
+            nonlocal t0
+            n = max(1, int(np.ceil(move.duration_s / dt)))
+            t = np.linspace(0.0, move.duration_s, n + 1)[1:]
+            parts_t.append(t0 + t)
+            parts_p.append(move.at(t))
+            parts_j.append(np.tile(jaws, (n, 1)))
+            t0 += move.duration_s
+            if hold_s > 0:
+                parts_t.append([t0 + hold_s])
+                parts_p.append(parts_p[-1][-1:])
+                parts_j.append(np.array([jaws]))
+                t0 += hold_s
+
+        closed, opened = [1.0, 1.0], [0.0, 0.0]
+        add(main, closed)
+        t_main = t0
+        add(hook, closed, cfg.hook_dwell_s)
+        t_hook = t0
+        parts_t.append([t0 + cfg.release_dwell_s])  # release: jaws open, held while they vent
+        parts_p.append(w[5:6])
+        parts_j.append(np.array([opened]))
+        t0 += cfg.release_dwell_s
+        t_release = t0
+        add(withdraw, opened)
+        times = np.concatenate([[0.0], *[np.asarray(x, float) for x in parts_t]])
+        pos = np.concatenate([self.grasp_pos[None], *parts_p])
+        jaws = np.concatenate([[self.start_jaws], *parts_j])
+        # lift / retreat / transfer: when the path passes closest to them (the blends cut corners)
+        main_t = times[(times > 0) & (times <= t_main + 1e-9)]
+        main_p = pos[1:len(main_t) + 1]
+        wp_t = []
+        lo = 0
+        for k in range(3):
+            d = np.linalg.norm(main_p[lo:] - w[k], axis=1)
+            lo += int(np.argmin(d))
+            wp_t.append(float(main_t[lo]))
+        wp_t += [t_main, t_hook, t_release, t0]
+        return times, pos, jaws, np.array(wp_t)
 
     def _time_segments(self):
         cfg = self.config
@@ -327,17 +406,29 @@ class RehangTrajectory:
 
     @property
     def duration_s(self) -> float:
+        if self._timed is not None:
+            return float(self._timed[0][-1])
         t0, dur = self._segments[-1][:2]
         return t0 + dur
 
     @property
     def waypoint_times_s(self) -> np.ndarray:
+        if self._timed is not None:
+            return self._timed[3].copy()
         return np.array([t0 + dur for t0, dur, *_ in self._segments])
 
     def at(self, t_s) -> np.ndarray:
         """Targets ``(len(t), 5)`` at times ``t_s`` (s since the grasp); clamps past the end."""
         t = np.atleast_1d(np.asarray(t_s, dtype=np.float64))
         out = np.empty((t.size, ACTION_DIM))
+        if self._timed is not None:
+            times, pos, jaws, _ = self._timed
+            for i in range(3):
+                out[:, i] = np.interp(t, times, pos[:, i])
+            # a jaw command holds from its sample on (no half-open interpolation)
+            k = np.clip(np.searchsorted(times, t, side="left"), 0, len(times) - 1)
+            out[:, JAWS] = jaws[k]
+            return out
         out[:, POS] = self.grasp_pos
         out[:, JAWS] = self.start_jaws
         for t0, dur, p0, wp, dist, v in self._segments:

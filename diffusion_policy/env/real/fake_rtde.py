@@ -63,8 +63,6 @@ SAFETY_MODE_PROTECTIVE_STOP = 3
 SAFETY_MODE_SAFEGUARD_STOP = 5
 SAFETY_MODE_ROBOT_EMERGENCY_STOP = 7
 RUNTIME_STOPPED, RUNTIME_PLAYING, RUNTIME_PAUSED = 1, 2, 4
-# UR10e joint limits (rad/s): base and shoulder 120 deg/s, elbow and wrists 180 deg/s
-UR10E_JOINT_SPEED_LIMITS = (2 * math.pi / 3,) * 2 + (math.pi,) * 4
 
 # UR10e link lengths (m), for the fake's joint angles
 _D1, _A2, _A3, _D4, _D5, _D6 = 0.1807, -0.6127, -0.57155, 0.17415, 0.11985, 0.11655

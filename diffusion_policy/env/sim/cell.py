@@ -89,6 +89,7 @@ class SimCellConfig:
     # noisy, late, sometimes held points; env/sim/perception.py, docs/perception.md)
     perception: str = "oracle"
     perception_overrides: dict = field(default_factory=dict)  # PerceptionConfig keys (used under perceived)
+    rehang: dict = field(default_factory=dict)  # RehangConfig fields over the cell's (e.g. profile: timed)
 
     @classmethod
     def from_dict(cls, cfg: "dict | SimCellConfig | None") -> "SimCellConfig":
@@ -139,11 +140,16 @@ class SimCellConfig:
         on them before the jaws open (dropped from the entry height, a narrow bird's hock could
         bounce off a plate edge and fall through)."""
         entry_z = float(self.shackle_pos_m[2]) + SHACKLE_ENTRY_CLEARANCE_M
-        return RehangConfig(shackle_pos_m=tuple(self.shackle_pos_m), transfer_z_m=entry_z, entry="side",
-                            approach_offset_m=(0.12 * self.shackle_mouth_dir_x, 0.0, 0.0),
-                            hook_clearance_m=SHACKLE_ENTRY_CLEARANCE_M,
-                            lift_m=0.12, withdraw_up_m=0.08, max_speed_mps=0.25, max_accel_mps2=0.3,
-                            release_dwell_s=1.5)
+        base = dict(shackle_pos_m=tuple(self.shackle_pos_m), transfer_z_m=entry_z, entry="side",
+                    approach_offset_m=(0.12 * self.shackle_mouth_dir_x, 0.0, 0.0),
+                    hook_clearance_m=SHACKLE_ENTRY_CLEARANCE_M,
+                    lift_m=0.12, withdraw_up_m=0.08, max_speed_mps=0.25, max_accel_mps2=0.3,
+                    release_dwell_s=1.5)
+        unknown = sorted(set(self.rehang) - {f.name for f in dataclasses.fields(RehangConfig)})
+        if unknown:
+            raise ValueError(f"sim cell config key 'rehang': unknown field(s) {unknown}; valid: "
+                             f"{[f.name for f in dataclasses.fields(RehangConfig)]}")
+        return RehangConfig(**{**base, **self.rehang})
 
     def action_space(self) -> ActionSpaceConfig:
         return ActionSpaceConfig(tuple(self.workspace_low_m), tuple(self.workspace_high_m), self.max_step_m,

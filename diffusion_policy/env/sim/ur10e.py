@@ -14,60 +14,15 @@ from robosuite.robots import register_robot_class
 
 from .mjcf import fmt, mat_to_quat_wxyz, write_temp_xml
 
-# Universal Robots UR10e DH parameters (metres, radians), joints 1..6.
-DH_D = np.array([0.1807, 0.0, 0.0, 0.17415, 0.11985, 0.11655])
-DH_A = np.array([0.0, -0.6127, -0.57155, 0.0, 0.0, 0.0])
-DH_ALPHA = np.array([np.pi / 2, 0.0, 0.0, np.pi / 2, -np.pi / 2, 0.0])
-JOINT_NAMES = ("shoulder_pan_joint", "shoulder_lift_joint", "elbow_joint",
-               "wrist_1_joint", "wrist_2_joint", "wrist_3_joint")
-# Limits as in UR's description package (elbow +-180 deg, others +-360 deg), rad.
-JOINT_LIMITS = np.array([[-2 * np.pi, 2 * np.pi], [-2 * np.pi, 2 * np.pi], [-np.pi, np.pi],
-                         [-2 * np.pi, 2 * np.pi], [-2 * np.pi, 2 * np.pi], [-2 * np.pi, 2 * np.pi]])
+from diffusion_policy.control.ur10e_kinematics import (  # noqa: F401 (re-exported)
+    DH_A, DH_ALPHA, DH_D, JOINT_LIMITS, JOINT_NAMES, TOOL_DOWN_R, dh_transform,
+    forward_kinematics, solve_ik)
+
 TORQUE_LIMITS_NM = np.array([330.0, 330.0, 150.0, 56.0, 56.0, 56.0])
 # Published link masses (kg): shoulder, upper arm, forearm, wrist 1-3 (base 4.0 kg is fixed).
 LINK_MASSES_KG = np.array([7.369, 13.051, 3.989, 2.1, 1.98, 0.615])
 BASE_MASS_KG = 4.0
 LINK_RADII_M = np.array([0.075, 0.06, 0.05, 0.045, 0.045, 0.045])
-
-
-def dh_transform(theta: float, d: float, a: float, alpha: float) -> np.ndarray:
-    ct, st, ca, sa = np.cos(theta), np.sin(theta), np.cos(alpha), np.sin(alpha)
-    return np.array([[ct, -st * ca, st * sa, a * ct],
-                     [st, ct * ca, -ct * sa, a * st],
-                     [0.0, sa, ca, d],
-                     [0.0, 0.0, 0.0, 1.0]])
-
-
-def forward_kinematics(q, tool=np.eye(4)) -> np.ndarray:
-    """Base -> flange (times ``tool``) homogeneous transform for joint angles ``q`` (6,)."""
-    T = np.eye(4)
-    for i in range(6):
-        T = T @ dh_transform(q[i], DH_D[i], DH_A[i], DH_ALPHA[i])
-    return T @ tool
-
-
-def solve_ik(target_pos, target_R, q0, tool=np.eye(4), iters: int = 200) -> np.ndarray:
-    """Damped least-squares IK (numerical Jacobian) for a tool pose in the base frame."""
-    q = np.asarray(q0, dtype=np.float64).copy()
-
-    def err(qq):
-        T = forward_kinematics(qq, tool)
-        dp = np.asarray(target_pos) - T[:3, 3]
-        Re = target_R @ T[:3, :3].T
-        dr = 0.5 * np.array([Re[2, 1] - Re[1, 2], Re[0, 2] - Re[2, 0], Re[1, 0] - Re[0, 1]])
-        return np.concatenate([dp, dr])
-
-    for _ in range(iters):
-        e = err(q)
-        if np.linalg.norm(e) < 1e-10:
-            break
-        J = np.empty((6, 6))
-        for j in range(6):
-            dq = np.zeros(6)
-            dq[j] = 1e-6
-            J[:, j] = (err(q + dq) - e) / -1e-6
-        q = q + np.linalg.solve(J.T @ J + 1e-6 * np.eye(6), J.T @ e)
-    return q
 
 
 # Collision classes (MuJoCo: two geoms collide when contype of one & conaffinity of the other).
@@ -149,8 +104,6 @@ def ur10e_mjcf() -> str:
 
 # Flange -> tool-down rest pose used for the start configuration (base frame): TCP above the table.
 HOME_TCP_POS_M = np.array([0.62, 0.0, 0.30])
-# Tool frame pointing down with jaw pairs along the base y axis: tool x = -X, y = +Y, z = -Z.
-TOOL_DOWN_R = np.array([[-1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, -1.0]])
 _Q_SEED = np.array([np.pi, -2.0, 2.0, -1.5708, -1.5708, np.pi / 2])
 
 

@@ -1,0 +1,240 @@
+"""Time-parameterized tool paths for the rehang: corners blended, timed time-optimally under the
+UR10e's joint speed and acceleration limits and the TCP's speed and acceleration limits (toppra),
+and shaped against the hanging carcass's swing (a zero-vibration input shaper).
+
+Pure: no simulator and no device. The path is checked in joint space through the arm's
+kinematics (``ur10e_kinematics``): every sample is solved for the tool-down pose, and the limits
+apply to those joint angles' derivatives, not only to the TCP. Usage::
+
+    from diffusion_policy.control.trajectory import MotionLimits, timed_path
+    times_s, pos_m = timed_path(waypoints_m, MotionLimits(), blend_m=0.05, dt_s=0.01)
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import numpy as np
+
+from diffusion_policy.control.ur10e_kinematics import (JOINT_SPEED_LIMITS_RAD_S, TOOL_DOWN_R,
+                                                       forward_kinematics, solve_ik_fast)
+
+# a tool-down elbow-up seed over the table (the simulated cell's home shape)
+Q_SEED = np.array([np.pi, -2.0, 2.0, -1.5708, -1.5708, np.pi / 2])
+TCP_OFFSET_M = 0.20  # flange -> jaw centre of the dual-jaw gripper (the cells' tcp_offset)
+
+
+@dataclass
+class MotionLimits:
+    """What a rehang may ask of the arm. ``speed_scale`` scales every speed (accelerations by its
+    square): 1 is the fastest the limits allow, smaller is the same path slower."""
+
+    tcp_speed_mps: float = 1.0  # the UR10e's TCP is rated about 1 m/s
+    tcp_accel_mps2: float = 2.0  # per base axis, corners' centripetal part included
+    joint_speed_rad_s: Sequence[float] = tuple(JOINT_SPEED_LIMITS_RAD_S)
+    joint_accel_rad_s2: Sequence[float] = (4.0,) * 6  # well inside what the arm can do loaded
+    speed_scale: float = 1.0
+    tcp_offset_m: float = TCP_OFFSET_M
+
+    def __post_init__(self):
+        if not 0 < self.speed_scale <= 1:
+            raise ValueError(f"speed_scale={self.speed_scale}: use (0, 1]")
+        for name in ("tcp_speed_mps", "tcp_accel_mps2"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+        if len(self.joint_speed_rad_s) != 6 or len(self.joint_accel_rad_s2) != 6:
+            raise ValueError("joint_speed_rad_s and joint_accel_rad_s2 need 6 values each")
+
+    def scaled(self) -> tuple[float, float, np.ndarray, np.ndarray]:
+        k = self.speed_scale
+        return (self.tcp_speed_mps * k, self.tcp_accel_mps2 * k * k,
+                np.asarray(self.joint_speed_rad_s, float) * k,
+                np.asarray(self.joint_accel_rad_s2, float) * k * k)
+
+    def tool(self) -> np.ndarray:
+        t = np.eye(4)
+        t[2, 3] = self.tcp_offset_m
+        return t
+
+
+def blended_path(waypoints_m, blend_m: float | Sequence[float], step_m: float = 0.005) -> np.ndarray:
+    """Dense points along straight segments between ``waypoints_m`` (N, 3), each interior corner
+    replaced by a quadratic Bezier blend starting and ending ``r`` from it (``r`` = ``blend_m`` for
+    that corner, at most 45 % of either adjacent segment). The blend stays inside the corner's
+    triangle, so it never leaves the convex hull of the waypoints."""
+    w = np.asarray(waypoints_m, dtype=np.float64).reshape(-1, 3)
+    keep = np.concatenate([[True], np.linalg.norm(np.diff(w, axis=0), axis=1) > 1e-9])
+    w = w[keep]
+    if len(w) < 2:
+        return w.copy()
+    n_corner = len(w) - 2
+    radii = np.broadcast_to(np.asarray(blend_m, dtype=np.float64), (max(n_corner, 1),))
+    pieces = [w[:1]]
+    start = w[0]
+    for i in range(1, len(w) - 1):
+        a, c, b = w[i - 1], w[i], w[i + 1]
+        la, lb = np.linalg.norm(c - a), np.linalg.norm(b - c)
+        r = min(float(radii[i - 1]), 0.45 * la, 0.45 * lb)
+        p_in = c - (c - a) / la * r
+        p_out = c + (b - c) / lb * r
+        pieces.append(_line(start, p_in, step_m)[1:])
+        if r > 0:
+            u = np.linspace(0.0, 1.0, max(3, int(np.ceil(2 * r / step_m)) + 1))[:, None]
+            pieces.append(((1 - u) ** 2 * p_in + 2 * u * (1 - u) * c + u ** 2 * p_out)[1:])
+        start = p_out
+    pieces.append(_line(start, w[-1], step_m)[1:])
+    out = np.concatenate(pieces)
+    keep = np.concatenate([[True], np.linalg.norm(np.diff(out, axis=0), axis=1) > 1e-9])
+    return out[keep]
+
+
+def _line(a, b, step_m: float) -> np.ndarray:
+    n = max(1, int(np.ceil(np.linalg.norm(b - a) / step_m)))
+    return a + (b - a) * np.linspace(0.0, 1.0, n + 1)[:, None]
+
+
+def joint_path(points_m: np.ndarray, limits: MotionLimits, q_seed=Q_SEED) -> np.ndarray:
+    """Tool-down joint angles (len, 6) along ``points_m``, each solved from the previous one (so
+    the arm stays on one branch); raises if a point cannot be reached."""
+    tool = limits.tool()
+    q = np.asarray(q_seed, dtype=np.float64)
+    out = np.empty((len(points_m), 6))
+    for i, p in enumerate(points_m):
+        q = solve_ik_fast(p, TOOL_DOWN_R, q, tool, iters=200 if i == 0 else 30)
+        err = np.linalg.norm(forward_kinematics(q, tool)[:3, 3] - p)
+        if err > 1e-5:
+            raise ValueError(f"rehang path point {np.round(p, 3).tolist()} is out of the UR10e's "
+                             f"reach with the tool down ({err * 1e3:.1f} mm off)")
+        out[i] = q
+    return out
+
+
+def time_optimal(points_m: np.ndarray, limits: MotionLimits, q_seed=Q_SEED):
+    """Time-optimal timing of a dense path, rest to rest, under ``limits`` (toppra, TOPP-RA).
+
+    The path is parameterized by its arc length ``s`` and carries, as one 10-D path, the joint
+    angles (joint speed and acceleration limits), the TCP position (per-axis TCP acceleration)
+    and ``s`` itself (TCP speed: ``ds/dt``). Returns ``(duration_s, f)`` with ``f(t)`` the
+    (len(t), 3) TCP positions."""
+    import toppra
+    import toppra.algorithm
+    import toppra.constraint
+
+    toppra.setup_logging("WARNING")
+    pts = np.asarray(points_m, dtype=np.float64)
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
+    q = joint_path(pts, limits, q_seed)
+    v_tcp, a_tcp, qd, qdd = limits.scaled()
+    big = 1e3  # no separate speed limit per axis: the arc-length dimension carries the TCP speed
+    vlim = np.concatenate([qd, [big] * 3, [v_tcp]])
+    alim = np.concatenate([qdd, [a_tcp] * 3, [a_tcp]])
+    path = toppra.SplineInterpolator(s, np.hstack([q, pts, s[:, None]]))
+    # constraints hold at the grid points: every path point is one, so a tight blend is not skipped
+    grid = np.unique(np.concatenate([s, np.linspace(0.0, s[-1], 100)]))
+    algo = toppra.algorithm.TOPPRA(
+        [toppra.constraint.JointVelocityConstraint(np.stack([-vlim, vlim], 1)),
+         toppra.constraint.JointAccelerationConstraint(np.stack([-alim, alim], 1))],
+        path, gridpoints=grid, parametrizer="ParametrizeConstAccel")
+    traj = algo.compute_trajectory(0.0, 0.0)
+    if traj is None:
+        raise RuntimeError("toppra found no feasible timing for the rehang path; lower its speed")
+
+    def f(t):
+        return np.asarray(traj(np.clip(np.atleast_1d(t), 0.0, traj.duration)))[:, 6:9]
+
+    return float(traj.duration), f
+
+
+def zv_shaper(period_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """Zero-vibration input shaper (two equal impulses half a period apart) for an undamped swing
+    of ``period_s``: a path convolved with it leaves the pendulum at rest when the path stops."""
+    return np.array([0.0, 0.5 * period_s]), np.array([0.5, 0.5])
+
+
+def shaped(f, duration_s: float, period_s: float | None):
+    """``f`` convolved with the ZV shaper for ``period_s`` (None or 0: unshaped). Each shaped
+    point is an average of two path points, so speeds and accelerations never exceed the
+    unshaped path's; the motion takes half a period longer."""
+    if not period_s:
+        return duration_s, f
+    delays, amps = zv_shaper(period_s)
+
+    def g(t):
+        t = np.atleast_1d(np.asarray(t, dtype=np.float64))
+        return sum(a * f(t - d) for d, a in zip(delays, amps))
+
+    return duration_s + float(delays[-1]), g
+
+
+@dataclass
+class JointCheck:
+    """Largest joint speed and acceleration of a sampled tool path, as fractions of the limits."""
+
+    max_speed_frac: float
+    max_accel_frac: float
+    max_speed_rad_s: list = field(default_factory=list)
+    max_accel_rad_s2: list = field(default_factory=list)
+    q_end: np.ndarray | None = None  # joint angles at the last sample
+
+    @property
+    def within(self) -> bool:
+        return self.max_speed_frac <= 1.0 + 1e-6 and self.max_accel_frac <= 1.0 + 1e-6
+
+
+def check_joint_limits(times_s, pos_m, limits: MotionLimits, q_seed=Q_SEED) -> JointCheck:
+    """Solve the sampled path in joint space and compare finite-difference speeds and
+    accelerations with the UR10e limits (unscaled: what the arm may do at all)."""
+    t = np.asarray(times_s, dtype=np.float64)
+    q = joint_path(np.asarray(pos_m, dtype=np.float64), limits, q_seed)
+    qd = np.gradient(q, t, axis=0)
+    qdd = np.gradient(qd, t, axis=0)
+    vmax = np.abs(qd).max(axis=0)
+    amax = np.abs(qdd).max(axis=0)
+    return JointCheck(float(np.max(vmax / np.asarray(limits.joint_speed_rad_s))),
+                      float(np.max(amax / np.asarray(limits.joint_accel_rad_s2))),
+                      vmax.tolist(), amax.tolist(), q[-1].copy())
+
+
+@dataclass
+class TimedMove:
+    """One rest-to-rest move of a rehang: ``f(t)`` for ``t`` in ``[0, duration_s]``."""
+
+    duration_s: float
+    f: object
+    points_m: np.ndarray  # the dense geometric path it follows
+    q_end: np.ndarray | None = None  # joint angles at its end (the next move's IK seed)
+
+    def at(self, t) -> np.ndarray:
+        return self.f(np.clip(np.atleast_1d(np.asarray(t, dtype=np.float64)), 0.0,
+                              self.duration_s))
+
+
+def plan_move(waypoints_m, limits: MotionLimits, blend_m=0.0, swing_period_s: float | None = None,
+              q_seed=Q_SEED, margin: float = 0.9, tries: int = 4, step_m: float = 0.01,
+              check_dt_s: float = 0.02) -> TimedMove:
+    """A blended, time-optimal, optionally swing-shaped move through ``waypoints_m``, checked in
+    joint space: planned at ``margin`` of the limits on a path sampled every ``step_m``, sampled
+    every ``check_dt_s``, solved for the joint angles and, if a finite-difference speed or
+    acceleration still exceeds a limit (between toppra's grid points), planned again slower until
+    it does not."""
+    pts = blended_path(waypoints_m, blend_m, step_m)
+    if len(pts) < 2:
+        p = np.asarray(waypoints_m, dtype=np.float64).reshape(-1, 3)[-1]
+        return TimedMove(0.0, lambda t: np.tile(p, (len(np.atleast_1d(t)), 1)), pts,
+                         np.asarray(q_seed, dtype=np.float64))
+    scale = margin
+    for _ in range(tries):
+        lim = MotionLimits(limits.tcp_speed_mps, limits.tcp_accel_mps2, limits.joint_speed_rad_s,
+                           limits.joint_accel_rad_s2, limits.speed_scale * scale,
+                           limits.tcp_offset_m)
+        duration, f = time_optimal(pts, lim, q_seed)
+        duration, f = shaped(f, duration, swing_period_s)
+        t = np.linspace(0.0, duration, max(3, int(np.ceil(duration / check_dt_s)) + 1))
+        chk = check_joint_limits(t, f(t), limits, q_seed)
+        over = max(chk.max_speed_frac / limits.speed_scale,
+                   np.sqrt(chk.max_accel_frac) / limits.speed_scale)
+        if over <= 1.0 + 1e-6:
+            return TimedMove(duration, f, pts, chk.q_end)
+        scale *= 0.97 / over
+    raise RuntimeError(f"rehang move through {np.round(waypoints_m, 3).tolist()} still exceeds the "
+                       f"UR10e limits after {tries} plans; lower the speed")

@@ -1,0 +1,125 @@
+"""The timed rehang: blended corners, time-optimal timing under the UR10e's limits checked in joint
+space, swing shaping, and the 7 waypoints' jaw sequence kept."""
+import itertools
+
+import numpy as np
+import pytest
+
+from diffusion_policy.action import RehangConfig, RehangTrajectory
+from diffusion_policy.control import trajectory as T
+from diffusion_policy.control.ur10e_kinematics import (TOOL_DOWN_R, forward_kinematics,
+                                                       forward_kinematics_batch, solve_ik,
+                                                       solve_ik_fast)
+
+SIM_REHANG = dict(shackle_pos_m=(0.35, -0.45, 0.75), transfer_z_m=0.755, entry="side",
+                  approach_offset_m=(0.12, 0.0, 0.0), hook_clearance_m=0.005, lift_m=0.12,
+                  withdraw_up_m=0.08, max_speed_mps=0.25, max_accel_mps2=0.3, release_dwell_s=1.5)
+
+
+def test_batched_kinematics_match_the_reference_and_ik_solves_tool_down():
+    rng = np.random.default_rng(0)
+    q = rng.uniform(-2.5, 2.5, (8, 6))
+    tool = np.eye(4)
+    tool[2, 3] = 0.2
+    assert np.allclose(forward_kinematics_batch(q, tool),
+                       np.stack([forward_kinematics(x, tool) for x in q]), atol=1e-12)
+    seed = T.Q_SEED
+    target = np.array([0.7, 0.1, 0.3])
+    a = solve_ik(target, TOOL_DOWN_R, seed, tool)
+    b = solve_ik_fast(target, TOOL_DOWN_R, seed, tool, iters=200)
+    for qq in (a, b):
+        T_ = forward_kinematics(qq, tool)
+        assert np.allclose(T_[:3, 3], target, atol=1e-8) and np.allclose(T_[:3, :3], TOOL_DOWN_R,
+                                                                         atol=1e-8)
+
+
+def test_blends_stay_inside_the_corner_and_keep_the_ends():
+    w = np.array([[0, 0, 0], [0, 0, 0.5], [0.5, 0, 0.5]], float)
+    pts = T.blended_path(w, 0.1, 0.005)
+    assert np.allclose(pts[0], w[0]) and np.allclose(pts[-1], w[-1])
+    # inside the triangle of the corner: x >= 0, z <= 0.5, and only near the corner off the lines
+    assert pts[:, 0].min() >= -1e-12 and pts[:, 2].max() <= 0.5 + 1e-12
+    off = (pts[:, 0] > 1e-9) & (pts[:, 2] < 0.5 - 1e-9)
+    assert off.any() and np.all(np.linalg.norm(pts[off] - w[1], axis=1) <= 0.1 * np.sqrt(2) + 1e-9)
+    # no kink: consecutive directions turn by a few degrees at most
+    d = np.diff(pts, axis=0)
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    assert np.degrees(np.arccos(np.clip((d[1:] * d[:-1]).sum(1), -1, 1))).max() < 15
+
+
+def test_a_timed_move_is_rest_to_rest_within_the_tcp_and_joint_limits():
+    lim = T.MotionLimits(tcp_speed_mps=0.8)
+    w = np.array([[0.8, 0.0, 0.06], [0.8, 0.0, 0.6], [0.45, -0.45, 0.6]])
+    move = T.plan_move(w, lim, [0.1])
+    t = np.arange(0.0, move.duration_s, 0.005)
+    p = move.at(t)
+    assert np.allclose(p[0], w[0], atol=1e-6) and np.allclose(move.at([move.duration_s])[0], w[-1],
+                                                              atol=1e-6)
+    v = np.linalg.norm(np.gradient(p, t, axis=0), axis=1)
+    assert v[0] < 0.02 and v[-1] < 0.02  # starts and ends at rest
+    assert v.max() <= 0.8 + 1e-3
+    chk = T.check_joint_limits(t, p, lim)
+    assert chk.within, chk
+    # and it is much faster than rest-to-rest segments at the v2 cell's 0.25 m/s
+    assert move.duration_s < 0.5 * sum(np.linalg.norm(np.diff(w, axis=0), axis=1)) / 0.25
+
+
+def test_the_zero_vibration_shaper_leaves_a_pendulum_at_rest_and_never_adds_speed():
+    """A linear pendulum (the hanging carcass) hung from the TCP: its swing after the move is
+    nearly gone when the move is shaped for its period, not when it is not."""
+    period = 0.9
+    w_n = 2 * np.pi / period
+    lim = T.MotionLimits()
+    pts = T.blended_path(np.array([[0.8, 0.0, 0.6], [0.45, -0.45, 0.6]]), 0.0, 0.01)
+    duration, f = T.time_optimal(pts, lim)
+
+    def residual_swing(g, d):
+        dt = 0.001
+        t = np.arange(0.0, d + 3 * period, dt)
+        x = g(t)[:, 0]
+        acc = np.gradient(np.gradient(x, dt), dt)
+        th, om, out = 0.0, 0.0, []
+        for a in acc:  # th'' = -w^2 th - a / L (small angles; L folded into the units)
+            om += (-w_n ** 2 * th - a) * dt
+            th += om * dt
+            out.append(th)
+        out = np.array(out)
+        return np.abs(out[t > d]).max(), np.abs(out).max()
+
+    plain, _ = residual_swing(f, duration)
+    d2, g = T.shaped(f, duration, period)
+    shaped_res, _ = residual_swing(g, d2)
+    assert d2 == pytest.approx(duration + period / 2)
+    assert shaped_res < 0.1 * plain
+    t = np.arange(0.0, d2, 0.005)
+    assert np.linalg.norm(np.gradient(g(t), t, axis=0), axis=1).max() <= lim.tcp_speed_mps + 1e-3
+
+
+GRASPS = [np.array(g) for g in itertools.product((0.68, 0.86), (-0.1, 0.1), (0.03, 0.08))]
+
+
+@pytest.mark.parametrize("grasp", GRASPS + [np.array([0.78, 0.0, 0.05])],
+                         ids=lambda g: "_".join(f"{v:.2f}" for v in g))
+def test_every_timed_rehang_over_the_pick_area_is_within_the_ur10e_limits(grasp):
+    cfg = RehangConfig(**SIM_REHANG, profile="timed", swing_period_s=0.9)
+    traj = RehangTrajectory(grasp, cfg)
+    t = np.arange(0.0, traj.duration_s, 0.01)
+    a = traj.at(t)
+    chk = T.check_joint_limits(t, a[:, :3], T.MotionLimits())
+    assert chk.within, (grasp, chk)
+    names = dict(zip(traj.names, traj.waypoint_times_s))
+    assert np.all(np.diff(traj.waypoint_times_s) >= 0)
+    # jaws closed until the release, open from it; ends on the withdraw point
+    assert np.all(a[t < names["hook"], 3:] == 1.0)
+    assert np.all(traj.at([names["release"] + 1e-6])[0, 3:] == 0.0)
+    assert np.allclose(traj.at([traj.duration_s])[0, :3], traj.waypoints[-1, :3], atol=1e-6)
+    seg = RehangTrajectory(grasp, RehangConfig(**SIM_REHANG))
+    t_seg = dict(zip(seg.names, seg.waypoint_times_s))
+    assert names["hook"] < 0.5 * t_seg["hook"]  # to the shackle in under half the v2 time
+
+
+def test_bad_rehang_profile_and_speed_scale_are_refused():
+    with pytest.raises(ValueError, match="rehang.profile"):
+        RehangConfig(profile="fast")
+    with pytest.raises(ValueError, match="speed_scale"):
+        RehangConfig(profile="timed", speed_scale=1.5)
