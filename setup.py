@@ -28,6 +28,8 @@ INSTALL_REQUIRES = [
     "accelerate>=1.0",
     "hydra-joblib-launcher>=1.2",
     "hydra-submitit-launcher>=1.2",
+    # time-optimal timing of the rehang under the UR10e's joint limits (control/trajectory.py)
+    "toppra>=0.6.10,<0.7",
 ]
 
 EXTRAS = {
