@@ -217,13 +217,14 @@ class RehangConfig:
 
     ``profile="segments"`` (cell v2): each segment is a straight line with a rest-to-rest
     trapezoidal speed profile under ``max_speed_mps`` / ``max_accel_mps2`` (the lift uses
-    ``lift_speed_mps``). ``profile="timed"``: lift, retreat, transfer and approach are one move
-    with blended corners (``blend_m`` at the transfer corner, ``entry_blend_m`` before the slots),
-    timed time-optimally under the UR10e's joint speed and acceleration limits and the TCP's
-    (``tcp_speed_mps``, ``tcp_accel_mps2``, ``joint_accel_rad_s2``, all times ``speed_scale``;
-    checked in joint space, ``control/trajectory.py``) and shaped against the carcass's swing
-    (``swing_period_s``: a zero-vibration shaper, so the bird arrives at the slots at rest); the
-    set-down, the dwells and the withdraw follow as in ``segments``.
+    ``lift_speed_mps``). ``profile="timed"``: lift, retreat and transfer are one move with a
+    blended corner (``blend_m``), timed time-optimally under the UR10e's joint speed and
+    acceleration limits and the TCP's (``tcp_speed_mps``, ``tcp_accel_mps2``,
+    ``joint_accel_rad_s2``, all times ``speed_scale``; checked in joint space,
+    ``control/trajectory.py``) and shaped against the carcass's swing (``swing_period_s``: a
+    zero-vibration shaper, so the bird stops in front of the slots at rest); the legs then slide
+    into the slots at ``entry_speed_mps`` and are set down, and the dwells and the withdraw follow
+    as in ``segments``.
     """
 
     shackle_pos_m: Sequence[float] = (0.35, -0.45, 0.75)
@@ -240,7 +241,8 @@ class RehangConfig:
     entry: str = "above"  # "above": legs dropped in from above; "side": slid in, then set down
     profile: str = "segments"  # segments | timed (see the class docstring)
     blend_m: float = 0.15  # timed: corner blend at the transfer corner
-    entry_blend_m: float = 0.02  # timed: at the corner before the slots (the legs go in straight)
+    entry_speed_mps: float = 0.25  # timed: the slide into the slots and the set-down ...
+    entry_accel_mps2: float = 0.3  # ... gently, so the arm does not overrun into the shackle bar
     tcp_speed_mps: float = 1.0  # timed: TCP speed limit (the UR10e's is about 1 m/s)
     tcp_accel_mps2: float = 2.0  # timed: per base axis
     joint_accel_rad_s2: float = 4.0  # timed: every joint (speeds: the UR10e's published limits)
@@ -253,6 +255,10 @@ class RehangConfig:
                              "set rehang.profile")
         if not 0 < self.speed_scale <= 1:
             raise ValueError(f"rehang speed_scale={self.speed_scale}: use (0, 1]")
+        for name in ("entry_speed_mps", "entry_accel_mps2", "tcp_speed_mps", "tcp_accel_mps2",
+                     "joint_accel_rad_s2"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"rehang.{name} must be positive, got {getattr(self, name)}")
         if self.entry not in ("above", "side"):
             raise ValueError(f"rehang entry={self.entry!r} is not one of 'above', 'side'; set rehang.entry")
         if self.lift_m < 0.05:
@@ -338,11 +344,15 @@ class RehangTrajectory:
         cfg, w = self.config, self.waypoints[:, :3]
         lim = MotionLimits(cfg.tcp_speed_mps, cfg.tcp_accel_mps2, tuple(JOINT_SPEED_LIMITS_RAD_S),
                            (cfg.joint_accel_rad_s2,) * 6, cfg.speed_scale)
-        # grasp -> lift -> retreat -> transfer -> approach in one move; lift and retreat are on
-        # one vertical line, so the blends are at the transfer corner and before the slots
-        main = plan_move(np.concatenate([self.grasp_pos[None], w[:4]]), lim,
-                         [0.0, cfg.blend_m, cfg.entry_blend_m], cfg.swing_period_s)
-        hook = plan_move(w[3:5], lim, q_seed=main.q_end)
+        slow = MotionLimits(min(cfg.entry_speed_mps, cfg.tcp_speed_mps),
+                            min(cfg.entry_accel_mps2, cfg.tcp_accel_mps2),
+                            lim.joint_speed_rad_s, lim.joint_accel_rad_s2, cfg.speed_scale)
+        # grasp -> lift -> retreat -> transfer in one move (lift and retreat are on one vertical
+        # line: the blend is at the transfer corner), shaped to stop swing-free before the slots
+        main = plan_move(np.concatenate([self.grasp_pos[None], w[:3]]), lim, [0.0, cfg.blend_m],
+                         cfg.swing_period_s)
+        entry = plan_move(w[2:4], slow, q_seed=main.q_end)
+        hook = plan_move(w[3:5], slow, q_seed=entry.q_end)
         withdraw = plan_move(w[5:7], lim, q_seed=hook.q_end)
         dt = 0.01
         parts_t, parts_p, parts_j = [], [], []
@@ -364,6 +374,7 @@ class RehangTrajectory:
 
         closed, opened = [1.0, 1.0], [0.0, 0.0]
         add(main, closed)
+        add(entry, closed)
         t_main = t0
         add(hook, closed, cfg.hook_dwell_s)
         t_hook = t0

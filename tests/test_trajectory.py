@@ -115,7 +115,7 @@ def test_every_timed_rehang_over_the_pick_area_is_within_the_ur10e_limits(grasp)
     assert np.allclose(traj.at([traj.duration_s])[0, :3], traj.waypoints[-1, :3], atol=1e-6)
     seg = RehangTrajectory(grasp, RehangConfig(**SIM_REHANG))
     t_seg = dict(zip(seg.names, seg.waypoint_times_s))
-    assert names["hook"] < 0.5 * t_seg["hook"]  # to the shackle in under half the v2 time
+    assert names["hook"] < 0.6 * t_seg["hook"]  # to the shackle in well under the v2 time
 
 
 def test_bad_rehang_profile_and_speed_scale_are_refused():
