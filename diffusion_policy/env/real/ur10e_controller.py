@@ -427,7 +427,12 @@ class RTDEBackend:
         if got.shape != (6,) or not np.allclose(got, tcp, atol=1e-6):
             return (f"TCP offset reads back as {np.round(got, 4).tolist()}, not robot.tcp_offset="
                     f"{tcp}: check the installation's TCP on the pendant")
+        # the RTDE receive stream shows the new payload a few cycles after the script set it
+        deadline = time.monotonic() + 1.0
         mass = float(self.recv.getPayload())
+        while abs(mass - float(cfg.payload_kg)) > 1e-3 and time.monotonic() < deadline:
+            time.sleep(0.01)
+            mass = float(self.recv.getPayload())
         if abs(mass - float(cfg.payload_kg)) > 1e-3:
             return (f"payload reads back as {mass} kg, not robot.payload_kg={cfg.payload_kg}: "
                     "check the installation's payload on the pendant")
