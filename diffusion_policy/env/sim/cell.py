@@ -120,6 +120,13 @@ class SimCellConfig:
             out.jaw_clamp_force_n()
         except ValueError as e:
             raise ValueError(f"sim cell config keys 'cylinder_bore_mm'/'supply_pressure_mpa': {e}") from None
+        reh = out.rehang_config()
+        if reh.profile == "timed" and reh.tcp_speed_mps * reh.speed_scale / out.control_hz > out.max_step_m:
+            raise ValueError(
+                f"sim cell config: rehang.profile=timed moves up to {reh.tcp_speed_mps * reh.speed_scale:g} "
+                f"m/s, {reh.tcp_speed_mps * reh.speed_scale / out.control_hz:.3f} m per control step, but "
+                f"max_step_m={out.max_step_m:g} caps every step; raise max_step_m (e.g. 0.12) or lower "
+                "rehang.speed_scale")
         if out.clamp_force_n is not None and not out.clamp_force_n > 0:
             raise ValueError(f"sim cell config key 'clamp_force_n' must be > 0 N (or null), got {out.clamp_force_n}")
         return out
