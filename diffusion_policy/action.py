@@ -241,7 +241,7 @@ class RehangConfig:
     entry: str = "above"  # "above": legs dropped in from above; "side": slid in, then set down
     profile: str = "segments"  # segments | timed (see the class docstring)
     blend_m: float = 0.15  # timed: corner blend at the transfer corner
-    entry_speed_mps: float = 0.25  # timed: the slide into the slots and the set-down ...
+    entry_speed_mps: float = 0.25  # timed: the slide into the slots and the set-down (not scaled) ...
     entry_accel_mps2: float = 0.3  # ... gently, so the arm does not overrun into the shackle bar
     tcp_speed_mps: float = 1.0  # timed: TCP speed limit (the UR10e's is about 1 m/s)
     tcp_accel_mps2: float = 2.0  # timed: per base axis
@@ -344,9 +344,10 @@ class RehangTrajectory:
         cfg, w = self.config, self.waypoints[:, :3]
         lim = MotionLimits(cfg.tcp_speed_mps, cfg.tcp_accel_mps2, tuple(JOINT_SPEED_LIMITS_RAD_S),
                            (cfg.joint_accel_rad_s2,) * 6, cfg.speed_scale)
+        # the slide-in and set-down keep their gentle limits whatever the speed_scale
         slow = MotionLimits(min(cfg.entry_speed_mps, cfg.tcp_speed_mps),
                             min(cfg.entry_accel_mps2, cfg.tcp_accel_mps2),
-                            lim.joint_speed_rad_s, lim.joint_accel_rad_s2, cfg.speed_scale)
+                            lim.joint_speed_rad_s, lim.joint_accel_rad_s2)
         # grasp -> lift -> retreat -> transfer in one move (lift and retreat are on one vertical
         # line: the blend is at the transfer corner), shaped to stop swing-free before the slots
         main = plan_move(np.concatenate([self.grasp_pos[None], w[:3]]), lim, [0.0, cfg.blend_m],
