@@ -34,6 +34,14 @@ import time
 import numpy as np
 
 
+def _save(res: dict, path: str | None) -> dict:
+    """The figures, also as JSON when ``--json`` names a file."""
+    if path:
+        with open(path, "w") as f:
+            json.dump(res, f, indent=2)
+    return res
+
+
 def pct(x, q):
     return float(np.percentile(np.asarray(x), q)) if len(x) else float("nan")
 
@@ -132,10 +140,7 @@ def main(argv=None) -> dict:
     ok_jit = res["period_err_p99_ms"] < 2.0
     print(f"  targets (idle machine): mean rate within 1 % -> {'met' if ok_rate else 'NOT met'}; "
           f"p99 period error < 2 ms -> {'met' if ok_jit else 'NOT met'}")
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump(res, f, indent=2)
-    return res
+    return _save(res, args.json)
 
 
 def controller_only(args) -> dict:
@@ -170,10 +175,7 @@ def controller_only(args) -> dict:
     print("\nUR10e controller process alone (ur_rtde fake: initPeriod/waitPeriod pacing)")
     for key, v in res.items():
         print(f"  {key:24s} {v:.3f}" if isinstance(v, float) else f"  {key:24s} {v}")
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump(res, f, indent=2)
-    return res
+    return _save(res, args.json)
 
 
 class CircleAgent:
@@ -263,10 +265,7 @@ def rollout(args) -> dict:
     met = res["timed"]["max_target_gap_periods"] <= 2.0
     print(f"  timed execution: no gap above 2 control periods -> {'met' if met else 'NOT met'} "
           f"(chunk/timed longest pause: {ratio:.1f}x)")
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump(res, f, indent=2)
-    return res
+    return _save(res, args.json)
 
 
 if __name__ == "__main__":

@@ -2,7 +2,6 @@
 Uno R4 (1200 on both boards, 2400 on the WiFi board), whatever path opens it."""
 from __future__ import annotations
 
-import time
 
 import pytest
 import serial
@@ -10,16 +9,9 @@ import serial
 from diffusion_policy.env.real.fake_arduino import FakeArduino
 from diffusion_policy.env.real.jaws import BAUDRATE, RESET_BAUDRATES, SerialJaws, find_port
 
+from test_real_devices import _wait
+
 FAST = dict(ack_timeout_s=0.05, retries=2, heartbeat_s=0.05, link_timeout_s=0.3, reconnect_s=0.05)
-
-
-def _wait(predicate, timeout_s: float) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.005)
-    return predicate()
 
 
 @pytest.fixture

@@ -13,6 +13,7 @@ import pytest
 
 from diffusion_policy.common.shm_ring import SharedRing
 from diffusion_policy.env.real import fake_rtde
+from diffusion_policy.env.real.session import StatusLine
 from diffusion_policy.env.real.ur10e_controller import (
     CMD_HOLD, CMD_KEEPALIVE, CMD_RECOVER, CMD_SCHEDULE, STATE_SPECS, STATUS_PROTECTIVE_STOP,
     STATUS_WATCHDOG_HOLD, ControlLoop, RobotConfig, UR10eController, WaypointInterpolator,
@@ -274,6 +275,22 @@ def sim_cell():
     procs = cell.processes()
     cell.close()
     assert all(not p.is_alive() for p in procs), "a device process outlived the cell"
+
+
+class RecordingStatus(StatusLine):
+    """A StatusLine that also keeps what it said and showed (for the assertions)."""
+
+    def __init__(self):
+        super().__init__()
+        self.said, self.shown = [], []
+
+    def say(self, text):
+        self.said.append(text)
+        super().say(text)
+
+    def show(self, text, force=False):
+        self.shown.append(text)
+        super().show(text, force)
 
 
 def _wait_for(pred, timeout_s):
@@ -643,14 +660,7 @@ def test_eval_real_waits_for_the_operator_to_home_or_recover_before_a_trial():
             self.problem = None
             return True, "recovered: ok"
 
-    class Status(StatusLine):
-        def __init__(self):
-            super().__init__()
-            self.said = []
-
-        def say(self, text):
-            self.said.append(text)
-
+    Status = RecordingStatus
     for key, problem, call in (("h", "NEEDS HOME (orientation; off by 180 deg)", "home"),
                                ("r", "FAULT program_stopped -> ...", "recover")):
         cell, status = Cell(problem), Status()
@@ -794,16 +804,7 @@ def test_demo_recording_flags_the_episode_when_the_jaw_link_is_lost_and_keeps_ea
     from diffusion_policy.env.real.spacemouse import ScriptedTeleop
     from diffusion_policy.env.real.session import StatusLine
 
-    class Status(StatusLine):
-        def __init__(self):
-            super().__init__()
-            self.said = []
-
-        def say(self, text):
-            self.said.append(text)
-            super().say(text)
-
-    status = Status()
+    status = RecordingStatus()
     pulled = {}
 
     def pull_during_second_episode():
@@ -854,20 +855,7 @@ def test_demo_recording_flags_a_stopped_robot_program_holds_the_arm_and_r_recove
     from diffusion_policy.env.real.spacemouse import ScriptedTeleop
     from diffusion_policy.scripts import demo_real
 
-    class Status(StatusLine):
-        def __init__(self):
-            super().__init__()
-            self.said, self.shown = [], []
-
-        def say(self, text):
-            self.said.append(text)
-            super().say(text)
-
-        def show(self, text, force=False):
-            self.shown.append(text)
-            super().show(text, force)
-
-    status = Status()
+    status = RecordingStatus()
     held = {}
 
     def stop_program_during_first_episode():

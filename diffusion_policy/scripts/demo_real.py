@@ -33,6 +33,7 @@ from diffusion_policy import CONFIG_DIR
 from diffusion_policy.action import WorkspaceBox
 from diffusion_policy.env.real.process_utils import Pacer
 from diffusion_policy.env.real.session import (Preview, StatusLine, open_keys, open_teleop,
+                                               operator_fix,
                                                shutdown_signals_as_keyboard_interrupt)
 
 FLOAT64_KEYS = ("timestamp",)
@@ -133,12 +134,7 @@ def record_session(cell, teleop, keys_src, rb, cfg, status, preview=None) -> int
                 if rec.active:  # what was recorded before the fault is kept, flagged
                     _videos(cell, cfg, rb.n_episodes, start=False)
                     saved_here += _save(rb, rec, cfg, status)
-                if ev.command is Command.RECOVER:
-                    ok, line = cell.recover()
-                else:
-                    status.say("homing slowly ...")
-                    ok, line = cell.home()
-                status.say(line)
+                operator_fix(cell, ev.command, status)
                 target = _actual(cell)  # the teleop target restarts where the arm is
         if quit_:
             break

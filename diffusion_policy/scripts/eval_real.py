@@ -34,7 +34,7 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
 from diffusion_policy import CONFIG_DIR
-from diffusion_policy.env.real.session import (StatusLine, open_keys,
+from diffusion_policy.env.real.session import (StatusLine, open_keys, operator_fix,
                                                shutdown_signals_as_keyboard_interrupt)
 
 
@@ -119,12 +119,7 @@ def make_ready(cell, keys_src, status, pending: list, auto_recover: bool = False
                        "slowly (check the path is clear); q quits", pending)
         if ev is None:
             return False
-        if ev.command is Command.RECOVER:
-            ok, line = cell.recover()
-        else:
-            status.say("homing slowly ...")
-            ok, line = cell.home()
-        status.say(line)
+        operator_fix(cell, ev.command, status)
 
 
 def run_trial(cell, ctrl, agent, cfg, trial: int, keys_src, status, pending: list, method: str,

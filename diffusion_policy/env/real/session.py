@@ -132,6 +132,20 @@ def open_teleop(cfg):
         raise SystemExit(f"error: {e}") from None
 
 
+def operator_fix(cell, command, status) -> bool:
+    """The operator's ``r`` (recover the latched robot faults) or ``h`` (home slowly) on a real
+    cell, told on the status line; True when the arm is ready again."""
+    from diffusion_policy.env.real.keyboard import Command
+
+    if command is Command.RECOVER:
+        ok, line = cell.recover()
+    else:
+        status.say("homing slowly ...")
+        ok, line = cell.home()
+    status.say(line)
+    return ok
+
+
 class StatusLine:
     """A live one-line status on a terminal (``\\r``), plain lines every few seconds otherwise.
 
