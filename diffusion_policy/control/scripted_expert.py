@@ -30,7 +30,9 @@ JAW_HALF_SPACING_M = 0.07  # jaw centres at TCP y +- this
 
 @dataclass
 class ExpertParams:
-    """One episode's operator: drawn from the seed."""
+    """One episode's operator: the first block is drawn from the seed (``OPERATOR_RANGES``), the
+    rest is the procedure every operator follows (fixed; named so the dataset's definition reads
+    here rather than in numbers inside ``act``)."""
 
     speed_mps: float
     descend_speed_mps: float
@@ -41,14 +43,60 @@ class ExpertParams:
     align_tol_m: float
     jitter_m: float  # size of the small corrections
     grasp_dz_m: float  # above the hock centre
+    # the procedure
+    above_reached_m: float = 0.01  # the approach ends once the TCP is this close above the legs
+    pause_steps: tuple = (1, 4)  # a hesitation lasts [lo, hi) control steps
+    align_slack_m: float = 0.002  # aligned: within align_tol_m plus this of the first jaw's spot
+    early_close_frac: float = 0.3  # early_close: valves fire 30 % of the way down
+    vent_steps: int = 1  # after the right valve, extra steps before the shift (it vents)
+    shift_fraction: float = 0.5  # the left jaw's offset is split: the fingers centre the rest
+    shift_max_m: float = 0.012
+    shift_speed_frac: float = 0.3  # of speed_mps: the held right leg is not dragged
+    shift_reach_m: float = 0.003
+    shift_max_steps: int = 12
+    jitter_z_frac: float = 0.3  # corrections are mostly sideways
+
+
+# the operator's draw per episode: (low, high) of uniform draws, integers for reaction_steps
+OPERATOR_RANGES = dict(speed_mps=(0.10, 0.18), descend_speed_mps=(0.05, 0.09),
+                       approach_z_m=(0.09, 0.14), bow_m=(-0.04, 0.04), pause_prob=(0.0, 0.06),
+                       reaction_steps=(1, 4), align_tol_m=(0.003, 0.006),
+                       jitter_m=(0.0, 0.0015), grasp_dz_m=(0.0015, 0.004))
+
+
+def draw_operator(rng: np.random.Generator, speed_scale: float = 1.0) -> ExpertParams:
+    """One operator from ``OPERATOR_RANGES`` (the draw order is the dataset's: do not reorder);
+    ``speed_scale`` scales both speeds after the draw, so the same seed is the same operator."""
+    drawn = {}
+    for name, (lo, hi) in OPERATOR_RANGES.items():
+        drawn[name] = int(rng.integers(lo, hi)) if name == "reaction_steps" else float(
+            rng.uniform(lo, hi))
+    drawn["speed_mps"] *= speed_scale
+    drawn["descend_speed_mps"] *= speed_scale
+    return ExpertParams(**drawn)
+
+
+@dataclass
+class _Geometry:
+    """Where the jaws must go this step, from the leg points seen now."""
+
+    left: np.ndarray
+    right: np.ndarray
+    grasp_z: float
+    left_aligned: np.ndarray  # TCP with the left jaw on the left leg
+    first: np.ndarray  # the first jaw's spot (the right jaw's, for the expert)
+    above: np.ndarray  # over ``first`` at the approach height
 
 
 class ScriptedExpert:
     def __init__(self, style: str = "expert", seed: int | None = None, control_dt_s: float = 0.1,
                  jaw_half_spacing_m: float = JAW_HALF_SPACING_M, too_low_m: float = 0.035,
-                 naive_height_m: float = 0.03, grasp_offset_m=(0.0, 0.0, 0.0)):
+                 naive_height_m: float = 0.03, grasp_offset_m=(0.0, 0.0, 0.0),
+                 speed_scale: float = 1.0):
         if style not in STYLES:
             raise ValueError(f"unknown scripted expert style {style!r}; use one of {', '.join(STYLES)}")
+        if not speed_scale > 0:
+            raise ValueError(f"scripted expert speed_scale={speed_scale}: must be positive")
         self.style = style
         self.seed = seed
         self.dt = float(control_dt_s)
@@ -56,6 +104,7 @@ class ScriptedExpert:
         self.too_low_m = float(too_low_m)
         self.naive_height_m = float(naive_height_m)
         self.grasp_offset_m = np.asarray(grasp_offset_m, dtype=np.float64).reshape(3)
+        self.speed_scale = float(speed_scale)
         self._episode = 0
         self.reset()
 
@@ -63,13 +112,7 @@ class ScriptedExpert:
         # a fresh operator mood per episode, reproducible from (seed, episode count)
         self.rng = np.random.default_rng(None if self.seed is None else [self.seed, self._episode])
         self._episode += 1
-        r = self.rng
-        self.p = ExpertParams(
-            speed_mps=float(r.uniform(0.10, 0.18)), descend_speed_mps=float(r.uniform(0.05, 0.09)),
-            approach_z_m=float(r.uniform(0.09, 0.14)), bow_m=float(r.uniform(-0.04, 0.04)),
-            pause_prob=float(r.uniform(0.0, 0.06)), reaction_steps=int(r.integers(1, 4)),
-            align_tol_m=float(r.uniform(0.003, 0.006)), jitter_m=float(r.uniform(0.0, 0.0015)),
-            grasp_dz_m=float(r.uniform(0.0015, 0.004)))
+        self.p = draw_operator(self.rng, self.speed_scale)
         self.phase = "approach"
         self.target = None
         self.jaws = np.zeros(2)
@@ -81,7 +124,21 @@ class ScriptedExpert:
 
     # ------------------------------------------------------------------------------------------
     def act(self, obs: dict) -> np.ndarray:
+        """One control step: hesitate, or carry on with the current phase; (1, 5) target + jaws."""
         eef = np.asarray(obs["robot_eef_pos"], dtype=np.float64).reshape(-1, 3)[-1]
+        geo = self._geometry(obs, eef)
+        if self.pause > 0:  # the operator hesitates: hold the target
+            self.pause -= 1
+            return self._out()
+        if self.phase in ("approach", "descend") and self.rng.random() < self.p.pause_prob:
+            self.pause = int(self.rng.integers(*self.p.pause_steps))
+            return self._out()
+        step = getattr(self, f"_{self.phase}", None)
+        if step is not None:  # "hold": keep the last target, jaws closed: the detector takes over
+            step(geo, eef)
+        return self._out()
+
+    def _geometry(self, obs: dict, eef: np.ndarray) -> _Geometry:
         # the true points where the cell also gives a detector's (perception: perceived): the
         # expert stands for an operator who sees the bird, the policy learns from what it perceives
         left = np.asarray(obs.get("true_left_leg_pos", obs["oracle_left_leg_pos"]),
@@ -112,77 +169,83 @@ class ScriptedExpert:
         left_aligned = np.array([left[0], left[1] - self.jaw_half, grasp_z])
         both = 0.5 * (right_aligned + left_aligned)
         if self.style == "one_leg":  # left jaw over the right leg: the other jaw closes on air
-            right_aligned = left_aligned = both = np.array([right[0], right[1] - self.jaw_half, grasp_z])
+            right_aligned = left_aligned = both = np.array([right[0], right[1] - self.jaw_half,
+                                                            grasp_z])
         first = both if self.style in ("naive", "early_close", "one_leg") else right_aligned
         if self.style == "collide":  # down onto the breast, below where the legs are grasped
             torso = np.asarray(obs["oracle_carcass_pos"], dtype=np.float64).reshape(-1, 3)[-1]
             first = np.array([torso[0], torso[1], 0.005])
         above = np.array([first[0], first[1], self.p.approach_z_m])
+        return _Geometry(left, right, grasp_z, left_aligned, first, above)
 
-        if self.pause > 0:  # the operator hesitates: hold the target
-            self.pause -= 1
-            return self._out()
-        if self.phase in ("approach", "descend") and self.rng.random() < self.p.pause_prob:
-            self.pause = int(self.rng.integers(1, 4))
-            return self._out()
+    # ------------------------------------------------------------------ the phases, in order
+    def _approach(self, geo: _Geometry, eef: np.ndarray) -> None:
+        """A smooth, slightly bowed path to above the first jaw's spot."""
+        self.progress = min(1.0, self.progress + self.p.speed_mps * self.dt /
+                            max(1e-6, np.linalg.norm(geo.above - self.start)))
+        s = self.progress
+        goal = self.start + (geo.above - self.start) * (3 * s * s - 2 * s ** 3)  # smooth start/stop
+        goal[1] += self.p.bow_m * np.sin(np.pi * s)  # hand paths bow a little
+        self._move_to(goal, 1.0)
+        if s >= 1.0 and np.linalg.norm(eef - geo.above) < self.p.above_reached_m:
+            self.phase = "descend"
 
-        if self.phase == "approach":
-            self.progress = min(1.0, self.progress + self.p.speed_mps * self.dt /
-                                max(1e-6, np.linalg.norm(above - self.start)))
-            s = self.progress
-            goal = self.start + (above - self.start) * (3 * s * s - 2 * s ** 3)  # smooth start/stop
-            goal[1] += self.p.bow_m * np.sin(np.pi * s)  # hand paths bow a little
-            self._move_to(goal, 1.0)
-            if s >= 1.0 and np.linalg.norm(eef - above) < 0.01:
-                self.phase = "descend"
-        elif self.phase == "descend":
-            goal = first.copy()
-            if self.style == "early_close":
-                goal[2] = grasp_z
-                if eef[2] < self.p.approach_z_m - 0.3 * (self.p.approach_z_m - grasp_z):
-                    self.jaws[:] = 1.0  # impatient: both valves while still well above the legs
-                    self.phase = "hold"
-            self._move_to(goal + self._jitter(), self.p.descend_speed_mps / self.p.speed_mps)
-            if self.phase == "descend" and np.linalg.norm(eef - first) < self.p.align_tol_m + 0.002:
-                self.phase = "close_first"
-                self.wait = self.p.reaction_steps
-        elif self.phase == "close_first":
-            self._move_to(first, 1.0)
-            if self.wait > 0:
-                self.wait -= 1
-            else:
-                if self.style in ("naive", "one_leg"):
-                    self.jaws[:] = 1.0
-                    self.phase = "hold"
-                else:
-                    self.jaws[1] = 1.0  # right jaw first, as the paper's operators did
-                    self.phase = "shift"
-                    self.wait = self.p.reaction_steps + 1
-        elif self.phase == "shift":
-            if self.wait > 0:  # let the right valve vent before moving on
-                self.wait -= 1
-                self._move_to(self.target, 1.0)
-                if self.wait == 0:
-                    # the right leg is held now, so dragging it fully would drag the whole bird:
-                    # like the operators, split the left jaw's offset and let its fingers centre the leg
-                    err_y = left[1] - (eef[1] + self.jaw_half)
-                    self.shift_goal = self.target + np.array([0.0, np.clip(0.5 * err_y, -0.012, 0.012), 0.0])
-                    self.shift_steps = 0
-            else:
-                self.shift_steps += 1
-                self._move_to(self.shift_goal + self._jitter(), 0.3)
-                if np.linalg.norm(eef[:2] - self.shift_goal[:2]) < 0.003 or self.shift_steps > 12:
-                    self.phase = "close_second"
-                    self.wait = self.p.reaction_steps
-        elif self.phase == "close_second":
-            self._move_to(self.shift_goal, 0.3)
-            if self.wait > 0:
-                self.wait -= 1
-            else:
-                self.jaws[0] = 1.0
+    def _descend(self, geo: _Geometry, eef: np.ndarray) -> None:
+        """Down onto the first jaw's spot, correcting a little on the way."""
+        goal = geo.first.copy()
+        if self.style == "early_close":
+            goal[2] = geo.grasp_z
+            if eef[2] < self.p.approach_z_m - self.p.early_close_frac * (
+                    self.p.approach_z_m - geo.grasp_z):
+                self.jaws[:] = 1.0  # impatient: both valves while still well above the legs
                 self.phase = "hold"
-        # "hold": keep the last target, jaws closed: the stable-grasp detector takes over
-        return self._out()
+        self._move_to(goal + self._jitter(), self.p.descend_speed_mps / self.p.speed_mps)
+        if self.phase == "descend" and np.linalg.norm(eef - geo.first) < (
+                self.p.align_tol_m + self.p.align_slack_m):
+            self.phase = "close_first"
+            self.wait = self.p.reaction_steps
+
+    def _close_first(self, geo: _Geometry, eef: np.ndarray) -> None:
+        """React, then the right valve (both for the single-shot styles)."""
+        self._move_to(geo.first, 1.0)
+        if self.wait > 0:
+            self.wait -= 1
+        elif self.style in ("naive", "one_leg"):
+            self.jaws[:] = 1.0
+            self.phase = "hold"
+        else:
+            self.jaws[1] = 1.0  # right jaw first, as the paper's operators did
+            self.phase = "shift"
+            self.wait = self.p.reaction_steps + self.p.vent_steps
+
+    def _shift(self, geo: _Geometry, eef: np.ndarray) -> None:
+        """Let the right valve vent, then move part of the way toward the left jaw's spot."""
+        if self.wait > 0:
+            self.wait -= 1
+            self._move_to(self.target, 1.0)
+            if self.wait == 0:
+                # the right leg is held now, so dragging it fully would drag the whole bird: like
+                # the operators, split the left jaw's offset and let its fingers centre the leg
+                err_y = geo.left[1] - (eef[1] + self.jaw_half)
+                dy = np.clip(self.p.shift_fraction * err_y, -self.p.shift_max_m, self.p.shift_max_m)
+                self.shift_goal = self.target + np.array([0.0, dy, 0.0])
+                self.shift_steps = 0
+            return
+        self.shift_steps += 1
+        self._move_to(self.shift_goal + self._jitter(), self.p.shift_speed_frac)
+        if (np.linalg.norm(eef[:2] - self.shift_goal[:2]) < self.p.shift_reach_m
+                or self.shift_steps > self.p.shift_max_steps):
+            self.phase = "close_second"
+            self.wait = self.p.reaction_steps
+
+    def _close_second(self, geo: _Geometry, eef: np.ndarray) -> None:
+        """React, then the left valve: both jaws closed, the stable-grasp detector takes over."""
+        self._move_to(self.shift_goal, self.p.shift_speed_frac)
+        if self.wait > 0:
+            self.wait -= 1
+        else:
+            self.jaws[0] = 1.0
+            self.phase = "hold"
 
     # ------------------------------------------------------------------------------------------
     @staticmethod
@@ -194,7 +257,7 @@ class ScriptedExpert:
 
     def _jitter(self) -> np.ndarray:
         j = self.rng.normal(0.0, self.p.jitter_m, 3)
-        j[2] *= 0.3
+        j[2] *= self.p.jitter_z_frac
         return j
 
     def _move_to(self, goal: np.ndarray, speed_scale: float):
