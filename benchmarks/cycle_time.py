@@ -159,6 +159,11 @@ def run_agent(target: str, args) -> tuple[str, list[dict], float]:
                        seed=args.seed, n_workers=args.workers, progress=False,
                        controller={"max_pick_time_s": args.max_pick_time})
     agent = runner.agent_spec(target)
+    if agent.kind == "scripted" and getattr(args, "expert_speed", 1.0) != 1.0:
+        import dataclasses
+
+        agent = dataclasses.replace(agent, expert_kwargs={**dict(agent.expert_kwargs),
+                                                          "speed_scale": args.expert_speed})
     name = agent.method_name
     spec = WorkerSpec(agent=agent, cell_cfg=runner.cell_config_for(agent),
                       controller_cfg=runner.controller_cfg)
@@ -221,6 +226,8 @@ def main(argv=None) -> int:
                    help="x-y distance to the grasp point that ends the approach (m)")
     p.add_argument("--out", default=None, help="folder for cycle_time.json and cycle_time.png "
                                                "(default data/outputs/cycle_time/<date>_<time>)")
+    p.add_argument("--expert-speed", type=float, default=1.0,
+                   help="the scripted expert's speed_scale (its operators' speeds times this)")
     p.add_argument("--cell", action="append", default=[], metavar="KEY=VALUE",
                    help="sim cell config override, repeatable (e.g. rehang.profile=timed, "
                         "rehang.swing_period_s=0.9, max_step_m=0.1)")
@@ -273,7 +280,7 @@ def main(argv=None) -> int:
         "command": "python benchmarks/cycle_time.py " + " ".join(sys.argv[1:] if argv is None else argv),
         "commit": source_commit(), "machine": cpu_summary(), "cell_version": CELL_VERSION,
         "seed_set": args.seeds, "n_per_exemplar": args.n, "max_pick_time_s": args.max_pick_time,
-        "cell_overrides": cell_overrides(args.cell),
+        "cell_overrides": cell_overrides(args.cell), "expert_speed_scale": args.expert_speed,
         "targets": {"expert": TARGETS, "learned": LEARNED_TARGETS},
         "finished_at": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
         "results": results})
