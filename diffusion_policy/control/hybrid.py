@@ -49,7 +49,7 @@ class HybridConfig:
     video_hw: Sequence[int] = (240, 320)
     video_every: int = 1  # keep every k-th control step
     timing: str = "chunk"  # chunk | timed (see the module docstring)
-    steps_per_inference: int | None = None  # timed: observe again after this many steps (None: chunk - 2)
+    steps_per_inference: int | None = None  # timed: observe again after this many steps (None: adaptive)
     action_exec_latency_s: float = 0.01  # timed: an action due sooner than this is dropped
 
     def __post_init__(self):
@@ -263,10 +263,10 @@ class TimedPick:
             self.inference_s.append(now - t_obs)
             ts = t_obs + dt * np.arange(1, n_chunk + 1)
             fresh = ts > now + cfg.action_exec_latency_s
+            self.n_dropped += int(np.sum(~fresh))
             if not fresh.any():  # inference overran the whole chunk: its last action, next step
                 k = int(np.ceil((now + cfg.action_exec_latency_s - t_obs) / dt))
                 ts, chunk, fresh = np.array([t_obs + k * dt]), chunk[-1:], np.array([True])
-            self.n_dropped += int(np.sum(~fresh))
             ts, chunk = ts[fresh], chunk[fresh]
             # what was scheduled before the new chunk's first action has been (or will be) run
             n, last = self._commit(ts[0], commanded)
