@@ -238,7 +238,7 @@ def run(cfg: DictConfig) -> int:
             max_pick_time_s=cfg.max_pick_time_s, stable_k=cfg.stable_k, settle_s=cfg.settle_s,
             timing="timed", steps_per_inference=cfg.steps_per_inference,
             action_exec_latency_s=cfg.action_exec_latency_s))
-        trial = 0
+        trial, not_ready = 0, 0
         while trial < cfg.n_trials:
             if not make_ready(cell, keys_src, status, pending, cfg.auto_recover):
                 break
@@ -252,7 +252,12 @@ def run(cfg: DictConfig) -> int:
                                          pending, method, ckpt_path, out)
             except CellNotReady as e:  # the arm stopped being ready while homing for the trial
                 status.say(f"trial {trial + 1} not started: {e}")
+                not_ready += 1
+                if not_ready >= 3:  # a cell that cannot start a trial must not loop unattended
+                    status.say("three trials in a row could not start: stopping")
+                    break
                 continue
+            not_ready = 0
             if row is None:
                 break
             success, reason = row["success"], row["failure_reason"]
