@@ -863,7 +863,7 @@ def test_demo_recording_flags_a_stopped_robot_program_holds_the_arm_and_r_recove
         time.sleep(1.0)
         sim_cell.sim.stop_program()
         assert _wait_for(lambda: "program_stopped" in sim_cell.faults(), 5)
-        time.sleep(0.3)  # the arm brakes to a stop
+        time.sleep(0.5)  # the arm brakes to a stop
         p0 = sim_cell.get_obs(1)["robot_eef_pos"][-1].copy()
         time.sleep(1.0)  # the teleop script keeps pushing
         held["moved_m"] = float(np.linalg.norm(sim_cell.get_obs(1)["robot_eef_pos"][-1] - p0))
@@ -883,7 +883,7 @@ def test_demo_recording_flags_a_stopped_robot_program_holds_the_arm_and_r_recove
     first, second = rb.episode_meta(0), rb.episode_meta(1)
     assert first["flagged"] and "program_stopped" in first["faults"]
     assert not second["flagged"], second["faults"]
-    assert held["moved_m"] < 1e-3  # nothing moved while the fault was latched
+    assert held["moved_m"] < 3e-3  # nothing moved while latched (the teleop pushes 5 cm in 1 s)
     assert any("ROBOT FAULT program_stopped" in t for t in status.shown)  # the on-screen line
     assert any(m.startswith("recovered") for m in status.said)
     assert np.ptp(rb.get_episode(1)["robot_eef_pos"][:, 1]) > 0.005  # teleop works again

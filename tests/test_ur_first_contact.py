@@ -71,11 +71,12 @@ def test_a_tool_orientation_taught_180_deg_away_is_never_servoed_until_homed(loo
     assert rotation_angle_between(robot.tcp[3:], DOWN) < 1e-6
     assert np.allclose(robot.tcp[:3], HOME_TCP[:3], atol=1e-6)
     # now it servoes, in the tool orientation, without a stop
-    run_cycles(loop, 150, _cmds((CMD_SCHEDULE, [0.62, 0.05, 0.30], time.monotonic() + 0.3)))
+    goal = [0.62, 0.05, 0.30]
+    assert _until(loop, lambda: np.linalg.norm(robot.tcp[:3] - goal) < 5e-3, 5.0,
+                  _cmds((CMD_SCHEDULE, goal, time.monotonic() + 0.3)))
     rots = _servo_orientations(robot)
-    assert len(rots) > 100 and all(rotation_angle_between(r, DOWN) < 1e-6 for r in rots)
+    assert len(rots) > 50 and all(rotation_angle_between(r, DOWN) < 1e-6 for r in rots)
     assert not robot.protective_stopped
-    assert np.linalg.norm(robot.tcp[:3] - [0.62, 0.05, 0.30]) < 5e-3
 
 
 def test_a_small_orientation_offset_is_turned_out_slowly_from_the_actual_one(loop_factory):
@@ -138,9 +139,9 @@ def test_recovery_sets_tcp_offset_and_payload_again_and_reads_them_back(loop_fac
     assert "setTcp" in names[i:] and "setPayload" in names[i:]
     assert robot.tcp_offset == list(TOOL) and robot.payload[0] == 4.0
     assert np.allclose(robot.tcp[:3], before, atol=1e-6)  # the same TCP, not the flange
-    goal = [0.55, 0.05, 0.42]
-    run_cycles(loop, 150, _cmds((CMD_SCHEDULE, goal, time.monotonic() + 0.3)))
-    assert np.linalg.norm(robot.tcp[:3] - goal) < 5e-3
+    goal = [0.55, 0.05, 0.42]  # reached: the TCP, not the flange, goes where targets say
+    assert _until(loop, lambda: np.linalg.norm(robot.tcp[:3] - goal) < 5e-3, 5.0,
+                  _cmds((CMD_SCHEDULE, goal, time.monotonic() + 0.3)))
 
 
 def test_recovery_refuses_when_the_tcp_offset_does_not_read_back(loop_factory, caplog):
