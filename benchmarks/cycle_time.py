@@ -72,27 +72,25 @@ def pick_phases(actions: np.ndarray, dt: float, near_m: float) -> dict[str, floa
     return {"approach": i_near * dt, "descent": (i_close - i_near) * dt, "close": (n - i_close) * dt}
 
 
-def rehang_phases(grasp_pos, rehang_cfg) -> dict[str, float]:
+def rehang_phases(grasp_pos, rehang_cfg, traj=None) -> dict[str, float]:
     """Lift / transfer / hook / release / withdraw durations (s) of the scripted rehang."""
     from diffusion_policy.action import RehangTrajectory
 
-    traj = RehangTrajectory(grasp_pos, rehang_cfg)
+    traj = traj or RehangTrajectory(grasp_pos, rehang_cfg)
     ends = dict(zip(traj.names, traj.waypoint_times_s))
     return {"lift": ends["lift"], "transfer": ends["approach"] - ends["lift"],
             "hook": ends["hook"] - ends["approach"], "release": ends["release"] - ends["hook"],
             "withdraw": ends["withdraw"] - ends["release"]}
 
 
-def rehang_joint_check(grasp_pos, rehang_cfg) -> dict[str, float]:
-    """The largest joint speed and acceleration the rehang commands, as fractions of the UR10e
-    limits: its path sampled every 10 ms and solved in joint space."""
-    from diffusion_policy.action import RehangTrajectory
+def rehang_joint_check(traj) -> dict[str, float]:
+    """The largest joint speed and acceleration a rehang trajectory commands, as fractions of the
+    UR10e limits: its path sampled every 10 ms and solved in joint space."""
     from diffusion_policy.control.trajectory import MotionLimits, check_joint_limits
 
-    traj = RehangTrajectory(grasp_pos, rehang_cfg)
     t = np.arange(0.0, traj.duration_s, 0.01)
     chk = check_joint_limits(t, traj.at(t)[:, :3], MotionLimits(
-        joint_accel_rad_s2=(rehang_cfg.joint_accel_rad_s2,) * 6))
+        joint_accel_rad_s2=(traj.config.joint_accel_rad_s2,) * 6))
     return {"joint_speed_frac": chk.max_speed_frac, "joint_accel_frac": chk.max_accel_frac}
 
 
@@ -103,8 +101,11 @@ def episode_timing(record: dict, actions: np.ndarray, dt: float, rehang_cfg, nea
            "pick_s": float(record.get("pick_time_s") or 0.0)}
     if out["stable_grasp"] and record.get("grasp_pos") is not None and len(actions):
         out.update(pick_phases(actions, dt, near_m))
-        out.update(rehang_phases(record["grasp_pos"], rehang_cfg))
-        out.update(rehang_joint_check(record["grasp_pos"], rehang_cfg))
+        from diffusion_policy.action import RehangTrajectory
+
+        traj = RehangTrajectory(record["grasp_pos"], rehang_cfg)  # planned once (timed: ~1 s)
+        out.update(rehang_phases(record["grasp_pos"], rehang_cfg, traj))
+        out.update(rehang_joint_check(traj))
         out["rehang_s"] = sum(out[p] for p in REHANG_PHASES)
         out["cycle_s"] = out["pick_s"] + out["rehang_s"]
     return out

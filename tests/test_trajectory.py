@@ -8,8 +8,7 @@ import pytest
 from diffusion_policy.action import RehangConfig, RehangTrajectory
 from diffusion_policy.control import trajectory as T
 from diffusion_policy.control.ur10e_kinematics import (TOOL_DOWN_R, forward_kinematics,
-                                                       forward_kinematics_batch, solve_ik,
-                                                       solve_ik_fast)
+                                                       forward_kinematics_batch, solve_ik)
 
 SIM_REHANG = dict(shackle_pos_m=(0.35, -0.45, 0.75), transfer_z_m=0.755, entry="side",
                   approach_offset_m=(0.12, 0.0, 0.0), hook_clearance_m=0.005, lift_m=0.12,
@@ -25,9 +24,8 @@ def test_batched_kinematics_match_the_reference_and_ik_solves_tool_down():
                        np.stack([forward_kinematics(x, tool) for x in q]), atol=1e-12)
     seed = T.Q_SEED
     target = np.array([0.7, 0.1, 0.3])
-    a = solve_ik(target, TOOL_DOWN_R, seed, tool)
-    b = solve_ik_fast(target, TOOL_DOWN_R, seed, tool, iters=200)
-    for qq in (a, b):
+    for qq in (solve_ik(target, TOOL_DOWN_R, seed, tool),  # the sim's home-pose settings
+               T.joint_path(target[None], T.MotionLimits())[0]):  # the rehang planner's
         T_ = forward_kinematics(qq, tool)
         assert np.allclose(T_[:3, 3], target, atol=1e-8) and np.allclose(T_[:3, :3], TOOL_DOWN_R,
                                                                          atol=1e-8)

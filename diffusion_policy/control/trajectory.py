@@ -11,13 +11,14 @@ apply to those joint angles' derivatives, not only to the TCP. Usage::
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from typing import Sequence
 
 import numpy as np
 
 from diffusion_policy.control.ur10e_kinematics import (JOINT_SPEED_LIMITS_RAD_S, TOOL_DOWN_R,
-                                                       forward_kinematics, solve_ik_fast)
+                                                       forward_kinematics, solve_ik)
 
 # a tool-down elbow-up seed over the table (the simulated cell's home shape)
 Q_SEED = np.array([np.pi, -2.0, 2.0, -1.5708, -1.5708, np.pi / 2])
@@ -100,7 +101,7 @@ def joint_path(points_m: np.ndarray, limits: MotionLimits, q_seed=Q_SEED) -> np.
     q = np.asarray(q_seed, dtype=np.float64)
     out = np.empty((len(points_m), 6))
     for i, p in enumerate(points_m):
-        q = solve_ik_fast(p, TOOL_DOWN_R, q, tool, iters=200 if i == 0 else 30)
+        q = solve_ik(p, TOOL_DOWN_R, q, tool, iters=200 if i == 0 else 30, tol=1e-9)
         err = np.linalg.norm(forward_kinematics(q, tool)[:3, 3] - p)
         if err > 1e-5:
             raise ValueError(f"rehang path point {np.round(p, 3).tolist()} is out of the UR10e's "
@@ -224,9 +225,7 @@ def plan_move(waypoints_m, limits: MotionLimits, blend_m=0.0, swing_period_s: fl
                          np.asarray(q_seed, dtype=np.float64))
     scale = margin
     for _ in range(tries):
-        lim = MotionLimits(limits.tcp_speed_mps, limits.tcp_accel_mps2, limits.joint_speed_rad_s,
-                           limits.joint_accel_rad_s2, limits.speed_scale * scale,
-                           limits.tcp_offset_m)
+        lim = dataclasses.replace(limits, speed_scale=limits.speed_scale * scale)
         duration, f = time_optimal(pts, lim, q_seed)
         duration, f = shaped(f, duration, swing_period_s)
         t = np.linspace(0.0, duration, max(3, int(np.ceil(duration / check_dt_s)) + 1))

@@ -39,34 +39,6 @@ def forward_kinematics(q, tool=np.eye(4)) -> np.ndarray:
     return T @ tool
 
 
-def solve_ik(target_pos, target_R, q0, tool=np.eye(4), iters: int = 200,
-             tol: float = 1e-10) -> np.ndarray:
-    """Damped least-squares IK (numerical Jacobian) for a tool pose in the base frame; stops once
-    the pose error (m and rad) is below ``tol``."""
-    q = np.asarray(q0, dtype=np.float64).copy()
-
-    def err(qq):
-        T = forward_kinematics(qq, tool)
-        dp = np.asarray(target_pos) - T[:3, 3]
-        Re = target_R @ T[:3, :3].T
-        dr = 0.5 * np.array([Re[2, 1] - Re[1, 2], Re[0, 2] - Re[2, 0], Re[1, 0] - Re[0, 1]])
-        return np.concatenate([dp, dr])
-
-    for _ in range(iters):
-        e = err(q)
-        if np.linalg.norm(e) < tol:
-            break
-        J = np.empty((6, 6))
-        for j in range(6):
-            dq = np.zeros(6)
-            dq[j] = 1e-6
-            J[:, j] = (err(q + dq) - e) / -1e-6
-        q = q + np.linalg.solve(J.T @ J + 1e-6 * np.eye(6), J.T @ e)
-    return q
-
-
-
-
 def forward_kinematics_batch(q, tool=np.eye(4)) -> np.ndarray:
     """:func:`forward_kinematics` for many joint vectors at once: ``q`` (n, 6) -> (n, 4, 4)."""
     q = np.atleast_2d(np.asarray(q, dtype=np.float64))
@@ -84,10 +56,11 @@ def forward_kinematics_batch(q, tool=np.eye(4)) -> np.ndarray:
     return T @ tool
 
 
-def solve_ik_fast(target_pos, target_R, q0, tool=np.eye(4), iters: int = 30,
-                  tol: float = 1e-9) -> np.ndarray:
-    """:func:`solve_ik` with the Jacobian's seven forward-kinematics evaluations in one batch
-    (for dense paths, where each solve starts next to the answer)."""
+def solve_ik(target_pos, target_R, q0, tool=np.eye(4), iters: int = 200,
+             tol: float = 1e-10) -> np.ndarray:
+    """Damped least-squares IK (numerical Jacobian) for a tool pose in the base frame; stops once
+    the pose error (m and rad) is below ``tol``. The Jacobian's seven forward-kinematics
+    evaluations go in one batch."""
     q = np.asarray(q0, dtype=np.float64).copy()
     target_pos = np.asarray(target_pos, dtype=np.float64)
     h = 1e-6

@@ -653,8 +653,7 @@ class ControlLoop:
         self.interp = WaypointInterpolator(now, reading.tcp_pose[:3])
         self.limiter = MotionLimiter(reading.tcp_pose[:3], cfg.max_speed_mps, cfg.max_accel_mps2,
                                      cfg.dt_s, self.box)
-        self.rotvec = reading.tcp_pose[3:6].copy()  # the commanded orientation starts at the actual
-        self._resync_to(reading, now)
+        self._resync_to(reading, now)  # the commanded orientation starts at the actual one
         self._check_start_pose(reading)
         self._latch(reading_faults(reading), reading)
 
