@@ -35,6 +35,8 @@ def main(argv=None) -> int:
                    help="more sim cell overrides (as cycle_time.py --cell)")
     p.add_argument("--expert-speed", type=float, default=1.0,
                    help="the scripted expert's speed_scale for the picks (as cycle_time.py)")
+    p.add_argument("--expert-pace", choices=["operator", "flowing"], default="operator",
+                   help="the scripted expert's pace for the picks (as cycle_time.py)")
     p.add_argument("--no-segments", action="store_true", help="skip the segments reference point")
     p.add_argument("--out", required=True, help="folder for sweep.json and sweep.png")
     args = p.parse_args(argv)
@@ -54,7 +56,7 @@ def main(argv=None) -> int:
         ns = argparse.Namespace(exemplars=args.exemplars.split(","), n=args.n, seeds=args.seeds,
                                 seed=None, workers=args.workers, max_pick_time=15.0, near_m=0.03,
                                 no_progress=False, cell=cell + list(args.cell),
-                                expert_speed=args.expert_speed)
+                                expert_speed=args.expert_speed, expert_pace=args.expert_pace)
         _, timings, wall = ct.run_agent("scripted", ns)
         s = ct.summarize(timings)["all"]
         fails: dict[str, int] = {}
@@ -86,7 +88,7 @@ def main(argv=None) -> int:
             sys.argv[1:] if argv is None else argv),
         commit=source_commit(), machine=cpu_summary(), cell_version=CELL_VERSION,
         seed_set=args.seeds, n_per_exemplar=args.n, expert_speed_scale=args.expert_speed,
-        points=rows,
+        expert_pace=args.expert_pace, points=rows,
         fastest_at_95=None if best is None else best["label"]))
     _plot(rows, out / "sweep.png")
     print(f"wrote {out / 'sweep.json'} and {out / 'sweep.png'}")

@@ -248,6 +248,7 @@ class RehangConfig:
     joint_accel_rad_s2: float = 4.0  # timed: every joint (speeds: the UR10e's published limits)
     speed_scale: float = 1.0  # timed: (0, 1], every speed (accelerations by its square)
     swing_period_s: float | None = None  # timed: the hanging carcass's swing period; None: unshaped
+    smooth_s: float | None = None  # timed: accelerations ramp over this (jerk-limited); None: bang-bang
 
     def __post_init__(self):
         if self.profile not in ("segments", "timed"):
@@ -267,6 +268,8 @@ class RehangConfig:
         for name in ("max_speed_mps", "lift_speed_mps", "max_accel_mps2"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"rehang.{name} must be positive, got {getattr(self, name)}")
+        if self.smooth_s is not None and self.smooth_s < 0:
+            raise ValueError(f"rehang.smooth_s must be >= 0 (or null), got {self.smooth_s}")
         for name in ("hook_dwell_s", "release_dwell_s"):
             if getattr(self, name) < 0:
                 raise ValueError(f"rehang.{name} must be >= 0, got {getattr(self, name)}")
@@ -351,7 +354,7 @@ class RehangTrajectory:
         # grasp -> lift -> retreat -> transfer in one move (lift and retreat are on one vertical
         # line: the blend is at the transfer corner), shaped to stop swing-free before the slots
         main = plan_move(np.concatenate([self.grasp_pos[None], w[:3]]), lim, [0.0, cfg.blend_m],
-                         cfg.swing_period_s)
+                         cfg.swing_period_s, smooth_s=cfg.smooth_s)
         entry = plan_move(w[2:4], slow, q_seed=main.q_end)
         hook = plan_move(w[3:5], slow, q_seed=entry.q_end)
         withdraw = plan_move(w[5:7], lim, q_seed=hook.q_end)

@@ -53,3 +53,48 @@ def test_the_expert_goes_through_its_phases_in_order_right_jaw_first(scale):
         r1 = HybridController(KinematicFakeCell(cameras=()), max_pick_time_s=30.0).run_episode(
             slow, seed=3)
         assert r.pick_time_s < 0.8 * r1.pick_time_s  # twice the speed: a clearly faster pick
+
+
+def test_the_flowing_pace_joins_the_phases_without_waits_and_fires_only_aligned():
+    """Same seed, same operator: the flowing pace reacts while the arm settles and closes the
+    second jaw as the shift arrives, so the pick is shorter; the right jaw still closes first,
+    each valve only with the TCP within the alignment tolerance of its spot."""
+    from diffusion_policy.control.scripted_expert import PACES
+
+    times = {}
+    for pace in PACES:
+        cell = KinematicFakeCell(cameras=())
+        agent = PhaseLog("expert", seed=5, control_dt_s=cell.control_dt_s, pace=pace)
+        fired = []
+
+        def on_step(obs, a, agent=agent, fired=fired):
+            eef = np.asarray(obs["robot_eef_pos"], dtype=np.float64).reshape(-1, 3)[-1]
+            fired.append((tuple(a[3:5]), agent.phase, eef))
+
+        r = HybridController(cell, max_pick_time_s=30.0).run_episode(agent, seed=5, on_step=on_step)
+        assert r.stable_grasp
+        assert agent.phases == ["approach", "descend", "close_first", "shift", "close_second", "hold"]
+        first = next(i for i, (j, _, _) in enumerate(fired) if any(j))
+        assert fired[first][0] == (0.0, 1.0)
+        times[pace] = r.pick_time_s
+    assert times["flowing"] < times["operator"] - 0.25  # at least the saved reactions
+    with pytest.raises(ValueError, match="pace"):
+        ScriptedExpert(pace="hurried")
+
+
+def test_a_flowing_valve_waits_for_the_arm_to_arrive():
+    """If the reaction is over before the TCP is over the leg, the valve waits for it."""
+    agent = ScriptedExpert("expert", seed=1, pace="flowing")
+    agent.p.reaction_steps = 0
+    first = np.array([0.7, 0.0, 0.02])
+    legs_z = first[2] - agent.p.grasp_dz_m  # the grasp height is the hocks' plus grasp_dz_m
+    obs = {"robot_eef_pos": first + np.array([0.0, 0.0, 0.03]),
+           "oracle_right_leg_pos": np.array([first[0], first[1] - 0.07, legs_z]),
+           "oracle_left_leg_pos": np.array([first[0], first[1] + 0.07, legs_z])}
+    agent.act(obs)  # first view
+    agent.phase, agent.wait = "close_first", 0
+    agent.act(obs)  # 3 cm above the spot: not aligned
+    assert agent.jaws.tolist() == [0.0, 0.0] and agent.phase == "close_first"
+    obs["robot_eef_pos"] = first.copy()
+    agent.act(obs)
+    assert agent.jaws.tolist() == [0.0, 1.0] and agent.phase == "shift"

@@ -248,3 +248,46 @@ def test_importing_the_cell_hides_robosuites_import_noise_but_not_its_warnings()
     loud = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
                           env={**env, "CHICGRASP_ROBOSUITE_IMPORT_WARNINGS": "1"})
     assert "robosuite_models" in loud.stdout + loud.stderr
+
+
+class _GoalLog:
+    """Records the OSC's position goal at every controller update of a cell's robosuite env."""
+
+    def __init__(self, env):
+        self.goals, self._env = [], env
+        self._orig = env._pre_action
+
+        def pre_action(action, policy_step=False):
+            self._orig(action, policy_step)
+            self.goals.append(np.array(env.robots[0].part_controllers["right"].goal_pos))
+
+        env._pre_action = pre_action
+
+
+@pytest.mark.parametrize("mode", ["step", "linear"])
+def test_linear_target_interpolation_ramps_the_goal_over_the_control_step(mode):
+    c = make_sim_cell({"exemplar": "chi_1", "cameras": [], "target_interpolation": mode})
+    try:
+        c.reset(seed=1)
+        p = c.get_obs()["robot_eef_pos"][-1].astype(float)
+        a = np.concatenate([p, [0, 0]])
+        c.exec_actions(a[None], np.array([c.now() + c.control_dt_s]))
+        log = _GoalLog(c._env)
+        jump = a + np.array([0.0, 0.05, 0.0, 0, 0])
+        c.exec_actions(jump[None], np.array([c.now() + c.control_dt_s]))
+        g = np.array(log.goals)[::c.cfg.controller_decimation]  # the OSC's updates
+        lo, hi = g[:, 1].min(), g[:, 1].max()
+        if mode == "step":  # the whole 5 cm at once (cell v2)
+            assert hi - lo < 1e-9 and np.allclose(g[0], g[-1])
+        else:  # from the previous target to the new one, evenly, arriving at the step's end
+            steps = np.diff(g[:, 1])
+            assert np.all(steps > 0) and np.allclose(steps, steps[0], rtol=1e-6)
+            assert g[-1, 1] - g[0, 1] == pytest.approx(0.05 * (1 - 1 / len(g)), rel=1e-6)
+            # and the next step starts from there: no jump back to the old target
+            log.goals.clear()
+            c.exec_actions(jump[None], np.array([c.now() + c.control_dt_s]))
+            assert np.ptp(np.array(log.goals)[:, 1]) < 1e-9
+    finally:
+        c.close()
+    with pytest.raises(ValueError, match="target_interpolation"):
+        make_sim_cell({"exemplar": "chi_1", "cameras": [], "target_interpolation": "cubic"})

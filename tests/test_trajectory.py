@@ -132,3 +132,35 @@ def test_the_sim_cell_refuses_a_timed_rehang_its_step_cap_would_clip():
         SimCellConfig.from_dict(dict(rehang=dict(profil="timed")))
     cfg = SimCellConfig.from_dict(dict(rehang=dict(profile="timed", speed_scale=0.5)))
     assert cfg.rehang_config().profile == "timed"  # 0.05 m a step at 10 Hz: within the cap
+
+
+def test_smoothing_limits_the_jerk_and_composes_with_the_swing_shaper():
+    """A moving average over ``smooth_s`` turns the bang-bang acceleration of a time-optimal
+    move into ramps (jerk <= a_max / smooth_s), adds ``smooth_s`` to the move and never adds
+    speed or acceleration; it composes with the ZV shaper (impulses sum to one)."""
+    d, a = T.shaper(0.9, 0.2)
+    assert a.sum() == pytest.approx(1.0) and d.max() == pytest.approx(0.45 + 0.2)
+    assert len(T.shaper(None, None)[0]) == 1
+    lim = T.MotionLimits()
+    pts = T.blended_path(np.array([[0.8, 0.0, 0.6], [0.45, -0.45, 0.6]]), 0.0, 0.01)
+    duration, f = T.time_optimal(pts, lim)
+    dt = 0.002
+
+    def peaks(g, dur):
+        t = np.arange(0.0, dur, dt)
+        x = g(t)
+        v = np.gradient(x, dt, axis=0)
+        acc = np.gradient(v, dt, axis=0)
+        jerk = np.gradient(acc, dt, axis=0)
+        return np.abs(acc).max(), np.abs(jerk).max()
+
+    a0, j0 = peaks(f, duration)
+    d1, g = T.shaped(f, duration, None, 0.2)
+    a1, j1 = peaks(g, d1)
+    assert d1 == pytest.approx(duration + 0.2)
+    assert a1 <= a0 + 1e-3
+    # the discrete moving average (11 impulses) steps the acceleration by a_max / 11 each
+    # 20 ms: jerk ~ a_max / 0.2 s, far below the unshaped move's steps
+    assert j1 < 0.2 * j0
+    with pytest.raises(ValueError, match="smooth_s"):
+        RehangConfig(profile="timed", smooth_s=-0.1)

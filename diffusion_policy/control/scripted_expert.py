@@ -55,6 +55,21 @@ class ExpertParams:
     shift_reach_m: float = 0.003
     shift_max_steps: int = 12
     jitter_z_frac: float = 0.3  # corrections are mostly sideways
+    # pace: how the phases join (PACES). "operator" (cell v2's demos) waits out each step: the TCP
+    # settles above the legs, then on them, before the reaction starts, and the left valve has its
+    # own reaction after the shift. "flowing" joins them as a practised operator does: the descent
+    # starts while the approach arrives, the reaction runs while the arm settles (a valve still
+    # fires only with its jaw aligned), the shift starts with the right valve, the left valve fires
+    # as the shift arrives
+    react_while_settling: bool = False
+    shift_reaction: bool = True  # a reaction between the right valve and the shift
+    second_reaction: bool = True  # a reaction between the shift's arrival and the left valve
+
+
+# procedure fields per pace (everything else in ExpertParams is the same for both)
+PACES = {"operator": {},
+         "flowing": dict(react_while_settling=True, vent_steps=0,
+                         shift_reaction=False, second_reaction=False)}
 
 
 # the operator's draw per episode: (low, high) of uniform draws, integers for reaction_steps
@@ -64,16 +79,18 @@ OPERATOR_RANGES = dict(speed_mps=(0.10, 0.18), descend_speed_mps=(0.05, 0.09),
                        jitter_m=(0.0, 0.0015), grasp_dz_m=(0.0015, 0.004))
 
 
-def draw_operator(rng: np.random.Generator, speed_scale: float = 1.0) -> ExpertParams:
+def draw_operator(rng: np.random.Generator, speed_scale: float = 1.0,
+                  pace: str = "operator") -> ExpertParams:
     """One operator from ``OPERATOR_RANGES`` (the draw order is the dataset's: do not reorder);
-    ``speed_scale`` scales both speeds after the draw, so the same seed is the same operator."""
+    ``speed_scale`` scales both speeds after the draw and ``pace`` sets how the phases join
+    (``PACES``), so the same seed is the same operator."""
     drawn = {}
     for name, (lo, hi) in OPERATOR_RANGES.items():
         drawn[name] = int(rng.integers(lo, hi)) if name == "reaction_steps" else float(
             rng.uniform(lo, hi))
     drawn["speed_mps"] *= speed_scale
     drawn["descend_speed_mps"] *= speed_scale
-    return ExpertParams(**drawn)
+    return ExpertParams(**drawn, **PACES[pace])
 
 
 @dataclass
@@ -92,11 +109,14 @@ class ScriptedExpert:
     def __init__(self, style: str = "expert", seed: int | None = None, control_dt_s: float = 0.1,
                  jaw_half_spacing_m: float = JAW_HALF_SPACING_M, too_low_m: float = 0.035,
                  naive_height_m: float = 0.03, grasp_offset_m=(0.0, 0.0, 0.0),
-                 speed_scale: float = 1.0):
+                 speed_scale: float = 1.0, pace: str = "operator"):
         if style not in STYLES:
             raise ValueError(f"unknown scripted expert style {style!r}; use one of {', '.join(STYLES)}")
         if not speed_scale > 0:
             raise ValueError(f"scripted expert speed_scale={speed_scale}: must be positive")
+        if pace not in PACES:
+            raise ValueError(f"scripted expert pace={pace!r}: use one of {', '.join(PACES)}")
+        self.pace = pace
         self.style = style
         self.seed = seed
         self.dt = float(control_dt_s)
@@ -112,7 +132,7 @@ class ScriptedExpert:
         # a fresh operator mood per episode, reproducible from (seed, episode count)
         self.rng = np.random.default_rng(None if self.seed is None else [self.seed, self._episode])
         self._episode += 1
-        self.p = draw_operator(self.rng, self.speed_scale)
+        self.p = draw_operator(self.rng, self.speed_scale, self.pace)
         self.phase = "approach"
         self.target = None
         self.jaws = np.zeros(2)
@@ -121,6 +141,7 @@ class ScriptedExpert:
         self.start = None
         self.first_view = None
         self.progress = 0.0
+        self.shift_goal = None
 
     # ------------------------------------------------------------------------------------------
     def act(self, obs: dict) -> np.ndarray:
@@ -200,7 +221,10 @@ class ScriptedExpert:
                 self.jaws[:] = 1.0  # impatient: both valves while still well above the legs
                 self.phase = "hold"
         self._move_to(goal + self._jitter(), self.p.descend_speed_mps / self.p.speed_mps)
-        if self.phase == "descend" and np.linalg.norm(eef - geo.first) < (
+        # operator: the reaction starts once the TCP is on the spot; flowing: once the commanded
+        # target is (the arm is still settling while the operator reacts)
+        where = self.target if self.p.react_while_settling else eef
+        if self.phase == "descend" and np.linalg.norm(where - geo.first) < (
                 self.p.align_tol_m + self.p.align_slack_m):
             self.phase = "close_first"
             self.wait = self.p.reaction_steps
@@ -210,13 +234,16 @@ class ScriptedExpert:
         self._move_to(geo.first, 1.0)
         if self.wait > 0:
             self.wait -= 1
+        elif self.p.react_while_settling and np.linalg.norm(eef - geo.first) >= (
+                self.p.align_tol_m + self.p.align_slack_m):
+            pass  # reacted, but the jaw is not over the leg yet: the valve waits for the arm
         elif self.style in ("naive", "one_leg"):
             self.jaws[:] = 1.0
             self.phase = "hold"
         else:
             self.jaws[1] = 1.0  # right jaw first, as the paper's operators did
             self.phase = "shift"
-            self.wait = self.p.reaction_steps + self.p.vent_steps
+            self.wait = self.p.reaction_steps * self.p.shift_reaction + self.p.vent_steps
 
     def _shift(self, geo: _Geometry, eef: np.ndarray) -> None:
         """Let the right valve vent, then move part of the way toward the left jaw's spot."""
@@ -224,19 +251,24 @@ class ScriptedExpert:
             self.wait -= 1
             self._move_to(self.target, 1.0)
             if self.wait == 0:
-                # the right leg is held now, so dragging it fully would drag the whole bird: like
-                # the operators, split the left jaw's offset and let its fingers centre the leg
-                err_y = geo.left[1] - (eef[1] + self.jaw_half)
-                dy = np.clip(self.p.shift_fraction * err_y, -self.p.shift_max_m, self.p.shift_max_m)
-                self.shift_goal = self.target + np.array([0.0, dy, 0.0])
-                self.shift_steps = 0
+                self._plan_shift(geo, eef)
             return
+        if self.shift_goal is None:  # flowing: the shift starts with the right valve
+            self._plan_shift(geo, eef)
         self.shift_steps += 1
         self._move_to(self.shift_goal + self._jitter(), self.p.shift_speed_frac)
         if (np.linalg.norm(eef[:2] - self.shift_goal[:2]) < self.p.shift_reach_m
                 or self.shift_steps > self.p.shift_max_steps):
             self.phase = "close_second"
-            self.wait = self.p.reaction_steps
+            self.wait = self.p.reaction_steps if self.p.second_reaction else 0
+
+    def _plan_shift(self, geo: _Geometry, eef: np.ndarray) -> None:
+        # the right leg is held now, so dragging it fully would drag the whole bird: like the
+        # operators, split the left jaw's offset and let its fingers centre the leg
+        err_y = geo.left[1] - (eef[1] + self.jaw_half)
+        dy = np.clip(self.p.shift_fraction * err_y, -self.p.shift_max_m, self.p.shift_max_m)
+        self.shift_goal = self.target + np.array([0.0, dy, 0.0])
+        self.shift_steps = 0
 
     def _close_second(self, geo: _Geometry, eef: np.ndarray) -> None:
         """React, then the left valve: both jaws closed, the stable-grasp detector takes over."""

@@ -152,19 +152,37 @@ def zv_shaper(period_s: float) -> tuple[np.ndarray, np.ndarray]:
     return np.array([0.0, 0.5 * period_s]), np.array([0.5, 0.5])
 
 
-def shaped(f, duration_s: float, period_s: float | None):
-    """``f`` convolved with the ZV shaper for ``period_s`` (None or 0: unshaped). Each shaped
-    point is an average of two path points, so speeds and accelerations never exceed the
-    unshaped path's; the motion takes half a period longer."""
-    if not period_s:
+def box_shaper(smooth_s: float, n: int = 11) -> tuple[np.ndarray, np.ndarray]:
+    """A moving average over ``smooth_s`` as ``n`` equal impulses: a path convolved with it ramps
+    each acceleration step over ``smooth_s`` (jerk <= the acceleration limit / ``smooth_s``)."""
+    return np.linspace(0.0, smooth_s, n), np.full(n, 1.0 / n)
+
+
+def shaper(period_s: float | None = None, smooth_s: float | None = None):
+    """The impulses ``(delays_s, amplitudes)`` of the ZV shaper for ``period_s`` convolved with the
+    moving average over ``smooth_s`` (either may be None or 0: left out)."""
+    delays, amps = np.zeros(1), np.ones(1)
+    parts = ([zv_shaper(period_s)] if period_s else []) + ([box_shaper(smooth_s)] if smooth_s else [])
+    for d, a in parts:
+        delays = (delays[:, None] + d[None, :]).ravel()
+        amps = (amps[:, None] * a[None, :]).ravel()
+    return delays, amps
+
+
+def shaped(f, duration_s: float, period_s: float | None, smooth_s: float | None = None):
+    """``f`` convolved with the ZV shaper for ``period_s`` and a moving average over
+    ``smooth_s`` (None or 0: left out). Each shaped point is a weighted average of path points,
+    so speeds and accelerations never exceed the unshaped path's; the motion takes half a period
+    plus ``smooth_s`` longer."""
+    if not period_s and not smooth_s:
         return duration_s, f
-    delays, amps = zv_shaper(period_s)
+    delays, amps = shaper(period_s, smooth_s)
 
     def g(t):
         t = np.atleast_1d(np.asarray(t, dtype=np.float64))
         return sum(a * f(t - d) for d, a in zip(delays, amps))
 
-    return duration_s + float(delays[-1]), g
+    return duration_s + float(delays.max()), g
 
 
 @dataclass
@@ -211,7 +229,7 @@ class TimedMove:
 
 
 def plan_move(waypoints_m, limits: MotionLimits, blend_m=0.0, swing_period_s: float | None = None,
-              q_seed=Q_SEED, margin: float = 0.9, tries: int = 4, step_m: float = 0.01,
+              q_seed=Q_SEED, smooth_s: float | None = None, margin: float = 0.9, tries: int = 4, step_m: float = 0.01,
               check_dt_s: float = 0.02) -> TimedMove:
     """A blended, time-optimal, optionally swing-shaped move through ``waypoints_m``, checked in
     joint space: planned at ``margin`` of the limits on a path sampled every ``step_m``, sampled
@@ -227,7 +245,7 @@ def plan_move(waypoints_m, limits: MotionLimits, blend_m=0.0, swing_period_s: fl
     for _ in range(tries):
         lim = dataclasses.replace(limits, speed_scale=limits.speed_scale * scale)
         duration, f = time_optimal(pts, lim, q_seed)
-        duration, f = shaped(f, duration, swing_period_s)
+        duration, f = shaped(f, duration, swing_period_s, smooth_s)
         t = np.linspace(0.0, duration, max(3, int(np.ceil(duration / check_dt_s)) + 1))
         chk = check_joint_limits(t, f(t), limits, q_seed)
         over = max(chk.max_speed_frac / limits.speed_scale,

@@ -73,6 +73,9 @@ class SimCellConfig:
     jaw_spacing_m: float = 0.14
     osc_kp: float = 300.0
     controller_decimation: int = 2  # OSC torques recomputed every k physics steps (2 ms each)
+    # step: each control step's target is the OSC's goal at once (cell v2); linear: the goal ramps
+    # from the previous target over the step, as the real cell's 250 Hz servo interpolator does
+    target_interpolation: str = "step"
     workspace_low_m: Sequence[float] = (0.3, -0.6, 0.005)
     workspace_high_m: Sequence[float] = (1.0, 0.6, 0.9)
     max_step_m: float = 0.05  # per control step
@@ -112,6 +115,9 @@ class SimCellConfig:
         check_perception_mode(out.perception, "sim cell config key 'perception'")
         out.perception_overrides = check_perception_overrides(out.perception_overrides,
                                                               "sim cell config key 'perception_overrides'")
+        if out.target_interpolation not in ("step", "linear"):
+            raise ValueError(f"sim cell config key 'target_interpolation' is {out.target_interpolation!r}; "
+                             "use 'step' or 'linear'")
         if out.n_obs_steps < 1:
             raise ValueError("sim cell config key 'n_obs_steps' must be >= 1")
         if not 1.0 <= out.control_hz <= 100.0:
@@ -254,7 +260,8 @@ class ChicGraspSimCell:
         if self._env is not None:
             self.close()
         self._env = env = ChicGraspEnv(self.spec, geom, control_freq=cfg.control_hz, osc_kp=cfg.osc_kp,
-                                       controller_decimation=cfg.controller_decimation)
+                                       controller_decimation=cfg.controller_decimation,
+                                       target_interpolation=cfg.target_interpolation)
         self.model = env.sim.model._model
         self.data = env.sim.data._data
         self._renderer = _Renderer(self.model, cfg.render_shadows)

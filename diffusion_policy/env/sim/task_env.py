@@ -212,10 +212,16 @@ class ChicGraspEnv(ManipulationEnv):
     def __init__(self, carcass: CarcassSpec, geometry: CellGeometry | None = None, control_freq: float = 10.0,
                  osc_kp: float = 300.0, use_camera_obs: bool = False, camera_names=None,
                  camera_heights: int = 96, camera_widths: int = 96, has_offscreen_renderer: bool | None = None,
-                 controller_decimation: int = 2, seed: int | None = None):
+                 controller_decimation: int = 2, seed: int | None = None,
+                 target_interpolation: str = "step"):
+        if target_interpolation not in ("step", "linear"):
+            raise ValueError(f"target_interpolation={target_interpolation!r} is not one of 'step', 'linear'")
         self.carcass_spec = carcass
         self.controller_decimation = max(1, int(controller_decimation))
+        self.target_interpolation = target_interpolation
         self._substep = 0
+        self._goal_from = None  # linear: where this control step's target ramps from
+        self._goal_last = None  # the last goal the OSC was given (base frame)
         self.geometry = geometry or CellGeometry()
         if has_offscreen_renderer is None:
             has_offscreen_renderer = use_camera_obs
@@ -268,14 +274,35 @@ class ChicGraspEnv(ManipulationEnv):
     def _setup_references(self):
         super()._setup_references()
 
+    def _reset_internal(self):
+        super()._reset_internal()
+        self._goal_from = self._goal_last = None  # a new episode's first target is not ramped
+
     def _pre_action(self, action, policy_step=False):
         # robosuite recomputes the OSC torques every 2 ms physics step, which is most of a control
         # step's cost; holding them for `controller_decimation` steps (250 Hz, below a UR's 500 Hz
         # servo rate) changes the tracking by well under a millimetre
+        # `linear` ramps the position goal from the previous step's target to this one over the
+        # control step, as a servo interpolator does between timestamped targets (a 10 Hz step
+        # target would kick the OSC with kp times the whole step at every control tick)
         if policy_step:
             self._substep = 0
+            self._goal_from = self._goal_last
         if self._substep % self.controller_decimation == 0:
-            super()._pre_action(action, policy_step)
+            if self.target_interpolation == "linear" and self._goal_from is not None:
+                n = max(1, int(round(self.control_timestep / self.model_timestep)))
+                alpha = min(1.0, (self._substep + self.controller_decimation) / n)
+                goal = self._goal_from + alpha * (np.asarray(action[:3], dtype=np.float64) - self._goal_from)
+                if policy_step:  # set_goal takes the ramp's first point with the orientation
+                    action = np.array(action, dtype=np.float64)
+                    action[:3] = goal
+                else:
+                    self.robots[0].part_controllers["right"].goal_pos = goal
+                super()._pre_action(action, policy_step)
+                self._goal_last = goal
+            else:
+                super()._pre_action(action, policy_step)
+                self._goal_last = np.array(action[:3], dtype=np.float64)
         self._substep += 1
 
     def reward(self, action=None):
