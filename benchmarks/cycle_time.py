@@ -160,13 +160,13 @@ def run_agent(target: str, args) -> tuple[str, list[dict], float]:
                        seed=args.seed, n_workers=args.workers, progress=False,
                        controller={"max_pick_time_s": args.max_pick_time})
     agent = runner.agent_spec(target)
-    if agent.kind == "scripted" and (getattr(args, "expert_speed", 1.0) != 1.0
-                                     or getattr(args, "expert_pace", "operator") != "operator"):
+    pace = getattr(args, "expert_pace", None)
+    if agent.kind == "scripted" and (getattr(args, "expert_speed", 1.0) != 1.0 or pace):
         import dataclasses
 
         agent = dataclasses.replace(agent, expert_kwargs={
             **dict(agent.expert_kwargs), "speed_scale": getattr(args, "expert_speed", 1.0),
-            "pace": getattr(args, "expert_pace", "operator")})
+            **({"pace": pace} if pace else {})})
     name = agent.method_name
     spec = WorkerSpec(agent=agent, cell_cfg=runner.cell_config_for(agent),
                       controller_cfg=runner.controller_cfg)
@@ -231,9 +231,10 @@ def main(argv=None) -> int:
                                                "(default data/outputs/cycle_time/<date>_<time>)")
     p.add_argument("--expert-speed", type=float, default=1.0,
                    help="the scripted expert's speed_scale (its operators' speeds times this)")
-    p.add_argument("--expert-pace", choices=["operator", "flowing"], default="operator",
-                   help="how the scripted expert joins its phases (operator: cell v2's demos; "
-                        "flowing: no waits between approach, descent, the two valves)")
+    p.add_argument("--expert-pace", choices=["operator", "flowing"], default=None,
+                   help="how the scripted expert joins its phases (default: the expert's, "
+                        "flowing since cell v3: no waits between descent and the two valves; "
+                        "operator: cell v2's demos)")
     p.add_argument("--cell", action="append", default=[], metavar="KEY=VALUE",
                    help="sim cell config override, repeatable (e.g. rehang.profile=timed, "
                         "rehang.swing_period_s=0.9, max_step_m=0.1)")

@@ -35,7 +35,7 @@ def main(argv=None) -> int:
                    help="more sim cell overrides (as cycle_time.py --cell)")
     p.add_argument("--expert-speed", type=float, default=1.0,
                    help="the scripted expert's speed_scale for the picks (as cycle_time.py)")
-    p.add_argument("--expert-pace", choices=["operator", "flowing"], default="operator",
+    p.add_argument("--expert-pace", choices=["operator", "flowing"], default=None,
                    help="the scripted expert's pace for the picks (as cycle_time.py)")
     p.add_argument("--no-segments", action="store_true", help="skip the segments reference point")
     p.add_argument("--out", required=True, help="folder for sweep.json and sweep.png")
@@ -46,7 +46,9 @@ def main(argv=None) -> int:
         raise SystemExit(f"error: --scales {args.scales!r}: give numbers in (0, 1], e.g. 0.5,1.0")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    points = [] if args.no_segments else [("segments", None, [])]
+    # the reference: cell v2's rest-to-rest segments with its 0.5 s hook dwell
+    points = [] if args.no_segments else [("segments", None, ["rehang.profile=segments",
+                                                              "rehang.hook_dwell_s=0.5"])]
     # the timed rehang moves up to 0.1 m per 10 Hz step: the cell's per-step cap must allow it
     fast = ["rehang.profile=timed", f"rehang.swing_period_s={args.swing_period or 'null'}",
             "max_step_m=0.12"]
@@ -113,7 +115,7 @@ def _plot(rows, path: Path) -> None:
     seg = [r for r in rows if r["speed_scale"] is None and r["median_rehang_s"] is not None]
     if seg:
         ax.plot([seg[0]["median_rehang_s"]], [100 * seg[0]["success"]], "s", color="k",
-                label="segments (cell v2)")
+                label="segments (the v2 rehang)")
     ax.axhline(95, color="grey", ls="--", lw=1, label="95 %")
     ax.set_xlabel("median rehang time, grasp to release (s)")
     ax.set_ylabel("success (%)")

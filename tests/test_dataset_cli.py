@@ -54,14 +54,16 @@ def _run(capsys, *argv) -> tuple[int, str, str]:
 def test_info_describes_the_store(sim_store, capsys):
     rc, out, _ = _run(capsys, "info", sim_store)
     assert rc == 0
-    assert "episodes 2," in out and "10.0 Hz" in out and "simulated cell version 2" in out
+    from diffusion_policy.env.sim_protocol import CELL_VERSION
+
+    assert "episodes 2," in out and "10.0 Hz" in out and f"simulated cell version {CELL_VERSION}" in out
     assert "chi_1 1, chi_2 1" in out
     assert "robot_joint_pos" in out and "(6,)" in out and "blosc" in out
     rc, out, _ = _run(capsys, "info", sim_store, "--json")
     info = json.loads(out)
     assert info["n_episodes"] == 2 and info["exemplars"] == {"chi_1": 1, "chi_2": 1}
     assert info["keys"]["action"]["shape"] == [5] and info["keys"]["action"]["dtype"] == "float32"
-    assert info["cell_versions"] == [2] and info["disk_bytes"] > 0
+    assert info["cell_versions"] == [CELL_VERSION] and info["disk_bytes"] > 0
 
 
 def test_check_passes_a_sound_store_and_names_each_problem(store, capsys):
@@ -148,7 +150,9 @@ def test_merge_refuses_stores_that_cannot_share_one(sim_store, tmp_path, capsys)
     meta[0]["cell_version"] = 1
     root["meta"].attrs["episode_meta"] = meta
     rc, _, err = _run(capsys, "merge", sim_store, old, "-o", tmp_path / "m.zarr")
-    assert rc == 2 and "cell versions [1, 2]" in err
+    from diffusion_policy.env.sim_protocol import CELL_VERSION
+
+    assert rc == 2 and f"cell versions [1, {CELL_VERSION}]" in err
     assert not (tmp_path / "m.zarr").exists()
 
 
