@@ -232,9 +232,9 @@ def main(argv=None) -> int:
     p.add_argument("--expert-speed", type=float, default=1.0,
                    help="the scripted expert's speed_scale (its operators' speeds times this)")
     p.add_argument("--expert-pace", choices=["operator", "flowing"], default=None,
-                   help="how the scripted expert joins its phases (default: the expert's, "
-                        "flowing since cell v3: no waits between descent and the two valves; "
-                        "operator: cell v2's demos)")
+                   help="how the scripted expert joins its phases (default: the expert's own, "
+                        "operator, as in cell v2's demos; flowing: it reacts while the arm "
+                        "settles and fires the two valves without waits between them)")
     p.add_argument("--cell", action="append", default=[], metavar="KEY=VALUE",
                    help="sim cell config override, repeatable (e.g. rehang.profile=timed, "
                         "rehang.swing_period_s=0.9, max_step_m=0.1)")

@@ -57,10 +57,10 @@ class ExpertParams:
     jitter_z_frac: float = 0.3  # corrections are mostly sideways
     # pace: how the phases join (PACES). "operator" (cell v2's demos) waits out each step: the TCP
     # settles above the legs, then on them, before the reaction starts, and the left valve has its
-    # own reaction after the shift. "flowing" joins them as a practised operator does: the descent
-    # starts while the approach arrives, the reaction runs while the arm settles (a valve still
-    # fires only with its jaw aligned), the shift starts with the right valve, the left valve fires
-    # as the shift arrives
+    # own reaction after the shift. "flowing" joins them as a practised operator does: the
+    # reaction runs while the arm settles on the leg (a valve still fires only with its jaw
+    # aligned), the shift starts with the right valve, the left valve fires as the shift arrives.
+    # (Starting the descent before the approach settles was tried: the pads then hit the table.)
     react_while_settling: bool = False
     shift_reaction: bool = True  # a reaction between the right valve and the shift
     second_reaction: bool = True  # a reaction between the shift's arrival and the left valve

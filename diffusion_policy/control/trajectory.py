@@ -229,13 +229,13 @@ class TimedMove:
 
 
 def plan_move(waypoints_m, limits: MotionLimits, blend_m=0.0, swing_period_s: float | None = None,
-              q_seed=Q_SEED, smooth_s: float | None = None, margin: float = 0.9, tries: int = 4, step_m: float = 0.01,
-              check_dt_s: float = 0.02) -> TimedMove:
-    """A blended, time-optimal, optionally swing-shaped move through ``waypoints_m``, checked in
-    joint space: planned at ``margin`` of the limits on a path sampled every ``step_m``, sampled
-    every ``check_dt_s``, solved for the joint angles and, if a finite-difference speed or
-    acceleration still exceeds a limit (between toppra's grid points), planned again slower until
-    it does not."""
+              q_seed=Q_SEED, smooth_s: float | None = None, margin: float = 0.9, tries: int = 4,
+              step_m: float = 0.01, check_dt_s: float = 0.02) -> TimedMove:
+    """A blended, time-optimal, optionally swing-shaped and jerk-limited (``smooth_s``) move
+    through ``waypoints_m``, checked in joint space: planned at ``margin`` of the limits on a path
+    sampled every ``step_m``, sampled every ``check_dt_s``, solved for the joint angles and, if a
+    finite-difference speed or acceleration still exceeds a limit (between toppra's grid points),
+    planned again slower until it does not."""
     pts = blended_path(waypoints_m, blend_m, step_m)
     if len(pts) < 2:
         p = np.asarray(waypoints_m, dtype=np.float64).reshape(-1, 3)[-1]
