@@ -137,15 +137,9 @@ def summarize(timings: list[dict]) -> dict:
 
 def cell_overrides(items) -> dict:
     """``--cell key=value`` pairs (dotted keys, YAML values) as a nested sim cell config."""
-    from omegaconf import OmegaConf
+    from diffusion_policy.common.config import dotlist_overrides
 
-    if not items:
-        return {}
-    try:
-        return OmegaConf.to_container(OmegaConf.from_dotlist(list(items)), resolve=True)
-    except Exception as e:  # noqa: BLE001 - one line naming the flag
-        raise SystemExit(f"error: --cell {' '.join(items)}: {e}; use key=value, e.g. "
-                         "--cell rehang.profile=timed --cell max_step_m=0.1") from None
+    return dotlist_overrides(items, "--cell", "rehang.profile=timed --cell max_step_m=0.1")
 
 
 def run_agent(target: str, args) -> tuple[str, list[dict], float]:
@@ -155,7 +149,15 @@ def run_agent(target: str, args) -> tuple[str, list[dict], float]:
     from diffusion_policy.env_runner.specs import WorkerSpec
     from tqdm import tqdm
 
-    runner = SimRunner(cell=cell_overrides(args.cell), exemplars=args.exemplars,
+    cell = cell_overrides(args.cell)
+    if target != "scripted" and not str(target).startswith("scripted:"):
+        from omegaconf import OmegaConf
+
+        from diffusion_policy.env_runner.sim_runner import checkpoint_task_info
+
+        # the cell the checkpoint was trained for (its rollouts'), under the --cell overrides
+        cell = OmegaConf.to_container(OmegaConf.merge(checkpoint_task_info(target)["cell"], cell))
+    runner = SimRunner(cell=cell, exemplars=args.exemplars,
                        n_episodes_per_exemplar=args.n, seed_set=args.seeds,
                        seed=args.seed, n_workers=args.workers, progress=False,
                        controller={"max_pick_time_s": args.max_pick_time})

@@ -720,3 +720,56 @@ def test_runner_prepares_its_workers_copies_of_a_policy_and_leaves_the_callers_a
     assert num_packed(policy) == 0 and not hasattr(policy, "inference_runs")
     with pytest.raises(ValueError, match="inference='fp8'"):
         SimRunner(cell={}, inference="fp8")
+
+
+def test_generate_sim_demos_records_cell_overrides_and_expert_flags_and_keeps_one_recipe(tmp_path, capsys):
+    """``--cell`` / ``--expert-speed`` / ``--expert-pace`` reach the cell and the expert, are
+    recorded with every demo, and a store refuses a second recipe; training adopts them."""
+    from omegaconf import OmegaConf
+
+    from diffusion_policy.dataset.replay_dataset import DatasetConfigError, store_cell_overrides
+    from diffusion_policy.scripts.generate_sim_demos import main
+    from diffusion_policy.workspace.train_workspace import TrainWorkspace
+
+    store = tmp_path / "fast.zarr"
+    common = ["-o", str(store), "--workers", "1", "--cameras", "none", "--no-progress",
+              "--exemplars", "chi_1"]
+    fast = ["--cell", "rehang.hook_dwell_s=0.2", "--cell", "target_interpolation=linear",
+            "--expert-speed", "2", "--expert-pace", "flowing"]
+    assert main(["--n", "1"] + common + fast) == 0
+    rb = ReplayBuffer.create_from_path(store, mode="r")
+    m = rb.episode_meta(0)
+    assert m["cell_overrides"] == {"rehang": {"hook_dwell_s": 0.2}, "target_interpolation": "linear"}
+    assert m["expert_kwargs"] == {"speed_scale": 2.0, "pace": "flowing"}
+    assert store_cell_overrides(rb) == m["cell_overrides"]
+    capsys.readouterr()
+    assert main(["--n", "1"] + common) == 2  # the default recipe into this store: refused
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "one recipe" in err and "-o" in err
+    assert ReplayBuffer.create_from_path(store, mode="r").n_episodes == 1
+    assert main(["--n", "1"] + common[:2] + ["--cameras", "none", "--no-progress", "--cell",
+                                               "rehang.hook_dwel_s=0.2", "-o", str(tmp_path / "x.zarr")]) == 2
+    assert "hook_dwel_s" in capsys.readouterr().err
+
+    class _Buffer:  # two episodes that disagree
+        episodes_meta = [{"source": "sim_scripted_expert", "cell_overrides": {"max_step_m": 0.1}},
+                         {"source": "sim_scripted_expert"}]
+
+    with pytest.raises(DatasetConfigError, match="one store holds one cell"):
+        store_cell_overrides(_Buffer(), "mixed.zarr")
+
+    class _Workspace:  # what adopt_cell_overrides reads of a workspace
+        cfg = OmegaConf.create({"task": {"env_runner": {"cell": {"image_hw": [96, 96],
+                                                                 "rehang": {"hook_dwell_s": 0.3}}}}})
+        printed = []
+
+        def print(self, *a):
+            self.printed.append(" ".join(map(str, a)))
+
+    ws = _Workspace()
+    TrainWorkspace.adopt_cell_overrides(ws, m["cell_overrides"])
+    cell = OmegaConf.to_container(ws.cfg.task.env_runner.cell)
+    # recorded keys fill in; the configured rollout cell's own keys win
+    assert cell == {"image_hw": [96, 96], "rehang": {"hook_dwell_s": 0.3},
+                    "target_interpolation": "linear"}
+    assert ws.printed and "recorded in the store" in ws.printed[0]

@@ -38,3 +38,17 @@ def dataclass_from_dict(cls: type[T], d: Any, where: str) -> T:
     d = to_plain_dict(d)
     check_keys(d, {f.name for f in dataclasses.fields(cls)}, where)
     return cls(**d)
+
+
+def dotlist_overrides(items, flag: str = "--cell", example: str = "rehang.profile=timed") -> dict:
+    """``key=value`` pairs (dotted keys, YAML values), as a command line's repeatable ``flag``
+    gives them, as one nested dict; a malformed pair is one line naming the flag."""
+    from omegaconf import OmegaConf
+
+    if not items:
+        return {}
+    try:
+        return OmegaConf.to_container(OmegaConf.from_dotlist(list(items)), resolve=True)
+    except Exception as e:  # noqa: BLE001 - one line naming the flag
+        raise SystemExit(f"error: {flag} {' '.join(items)}: {e}; use key=value, e.g. "
+                         f"{flag} {example}") from None

@@ -53,6 +53,21 @@ def store_cell_version(replay_buffer, source: str = "store") -> int | None:
     return versions.pop() if versions else None
 
 
+def store_cell_overrides(replay_buffer, source: str = "store") -> dict:
+    """The sim cell overrides a store's simulated episodes were recorded with (episode meta
+    ``cell_overrides``, ``generate_sim_demos --cell``); ``{}`` when none were given. Episodes
+    recorded with different overrides in one store raise one line."""
+    import json
+
+    seen = {json.dumps(m.get("cell_overrides") or {}, sort_keys=True)
+            for m in replay_buffer.episodes_meta if str(m.get("source", "")).startswith("sim")}
+    if len(seen) > 1:
+        raise DatasetConfigError(f"{source}: episodes recorded with different sim cell overrides "
+                                 f"({', '.join(sorted(seen))}) are mixed in one store; split it so "
+                                 "one store holds one cell")
+    return json.loads(seen.pop()) if seen else {}
+
+
 def validate_shape_meta(shape_meta: Mapping, store_path: str | Path) -> dict:
     """Check shape_meta against the store's arrays; return it as a plain dict.
 
@@ -138,6 +153,7 @@ class ReplayDataset(torch.utils.data.Dataset):
                                                          keys=self.obs_keys + [ACTION_KEY])
         n_episodes = self.replay_buffer.n_episodes
         self.cell_version = store_cell_version(self.replay_buffer, self.zarr_path)
+        self.cell_overrides = store_cell_overrides(self.replay_buffer, self.zarr_path)
         self.val_mask = get_val_mask(n_episodes, val_ratio, seed)
         self.train_mask = downsample_mask(~self.val_mask, max_train_episodes, seed)
         self._mask = self.train_mask

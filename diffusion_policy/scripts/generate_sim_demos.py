@@ -228,17 +228,50 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p.add_argument("--max-attempts", type=int, default=None,
                    help="attempts per exemplar before giving up (default 2 x quota + 10)")
     p.add_argument("--control-hz", type=float, default=None, help="control rate (cell default)")
+    p.add_argument("--cell", action="append", default=[], metavar="KEY=VALUE",
+                   help="sim cell config override, repeatable, as benchmarks/cycle_time.py takes "
+                        "them (e.g. rehang.profile=timed); recorded with each demo, and a store "
+                        "holds one set of them")
+    p.add_argument("--expert-speed", type=float, default=1.0,
+                   help="the scripted expert's speed_scale (its operators' speeds times this)")
+    p.add_argument("--expert-pace", choices=["operator", "flowing"], default=None,
+                   help="how the scripted expert joins its phases (default: its own, operator)")
     p.add_argument("--cell-factory", default=DEFAULT_CELL_FACTORY, help=argparse.SUPPRESS)
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     args = p.parse_args(argv)
     check_episode_args(p, args)
     if args.image_size < 8:
         p.error("--image-size must be at least 8")
+    if not args.expert_speed > 0:
+        p.error(f"--expert-speed must be positive, got {args.expert_speed}")
+    from diffusion_policy.common.config import dotlist_overrides
+
+    args.cell_overrides = dotlist_overrides(args.cell)
     return args
 
 
+def expert_kwargs(args: argparse.Namespace) -> dict:
+    """The scripted expert's keywords beyond its style (empty: its defaults, as before)."""
+    out = {}
+    if args.expert_speed != 1.0:
+        out["speed_scale"] = float(args.expert_speed)
+    if args.expert_pace:
+        out["pace"] = args.expert_pace
+    return out
+
+
+def store_recipe(rb) -> set[str]:
+    """The distinct (cell overrides, expert keywords) a store's episodes were recorded with, as
+    JSON strings (episodes from before these were recorded count as none)."""
+    import json
+
+    return {json.dumps([m.get("cell_overrides") or {}, m.get("expert_kwargs") or {}], sort_keys=True)
+            for m in rb.episodes_meta}
+
+
 def cell_config(args: argparse.Namespace) -> dict:
-    cfg = {"cameras": list(args.cameras), "image_hw": [args.image_size, args.image_size]}
+    cfg = {**getattr(args, "cell_overrides", {}), "cameras": list(args.cameras),
+           "image_hw": [args.image_size, args.image_size]}
     if args.control_hz:
         cfg["control_hz"] = float(args.control_hz)
     if args.randomization:
@@ -292,6 +325,15 @@ def main(argv: Sequence[str] | None = None) -> int:
               f"records {perception}; the leg keys of one store mean one thing: write a new store with -o",
               file=sys.stderr)
         return 2
+    recipe = store_recipe(rb)
+    import json
+
+    mine = json.dumps([args.cell_overrides, expert_kwargs(args)], sort_keys=True)
+    if recipe and recipe != {mine}:
+        print(f"error: {out} holds demos recorded with other --cell / --expert-* settings "
+              f"({', '.join(sorted(recipe))}; this run: {mine}); one store holds one recipe: "
+              "give the same flags or write a new store with -o", file=sys.stderr)
+        return 2
     perception_params = None
     if perception == "perceived":  # what the defaults were when these demos were written
         from diffusion_policy.env.sim.perception import resolve_perception
@@ -307,8 +349,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     plan = DemoPlan(quota, start, max_attempts)
-    spec = WorkerSpec(agent=AgentSpec("scripted", style=args.style), cell_cfg=cell_config(args),
-                      cell_factory=args.cell_factory)
+    spec = WorkerSpec(agent=AgentSpec("scripted", style=args.style, expert_kwargs=expert_kwargs(args)),
+                      cell_cfg=cell_config(args), cell_factory=args.cell_factory)
     failures: dict[str, collections.Counter] = collections.defaultdict(collections.Counter)
     t0 = time.perf_counter()
     n_steps_added = 0
@@ -341,7 +383,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             perception=perception, **({"perception_params": perception_params} if perception_params else {}),
             n_pick_steps=int(rec.get("n_pick_steps") or len(steps["action"])),
             pick_time_s=rec.get("pick_time_s"), total_time_s=rec.get("total_time_s"),
-            cameras=list(args.cameras), image_size=args.image_size)
+            cameras=list(args.cameras), image_size=args.image_size,
+            **({"cell_overrides": args.cell_overrides} if args.cell_overrides else {}),
+            **({"expert_kwargs": expert_kwargs(args)} if expert_kwargs(args) else {}))
         rb.add_episode(steps, meta)
         if bar is not None:
             bar.update(1)

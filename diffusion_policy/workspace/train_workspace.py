@@ -21,7 +21,7 @@ from typing import Any, Mapping
 
 import numpy as np
 import torch
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig, OmegaConf, open_dict
 from tqdm import tqdm
 
 from diffusion_policy.common.checkpoint import (atomic_write_bytes, capture_rng_state,
@@ -564,6 +564,22 @@ class TrainWorkspace:
         if self._wandb is not None:
             self._wandb.log(record, step=record["global_step"])
 
+    def adopt_cell_overrides(self, recorded: dict) -> None:
+        """The demos' sim cell overrides (``generate_sim_demos --cell``) go under the rollouts'
+        ``task.env_runner.cell``, whose own keys win: in-training rollouts, and ``eval_sim`` and
+        ``benchmarks/cycle_time.py`` later (they read the checkpoint's), run the cell the policy
+        was shown."""
+        node = self.cfg.task.get("env_runner")
+        if not recorded or node is None:
+            return
+        configured = OmegaConf.to_container(node.get("cell") or {}, resolve=True)
+        merged = OmegaConf.to_container(OmegaConf.merge(recorded, configured), resolve=True)
+        if merged != configured:
+            with open_dict(node):
+                node.cell = merged
+            self.print(f"task.env_runner.cell: the demos' sim cell overrides {recorded} "
+                       "(recorded in the store) apply to rollouts and evaluation")
+
     # ------------------------------------------------------------------ run
     def run(self) -> dict:
         cfg, t = self.cfg, self.cfg.training
@@ -573,6 +589,7 @@ class TrainWorkspace:
 
         dataset, val_dataset = self.build_datasets()
         self.cell_version = getattr(dataset, "cell_version", None)
+        self.adopt_cell_overrides(getattr(dataset, "cell_overrides", None) or {})
         normalizer = self.fit_normalizer(dataset)
         self.model = self.build_policy(normalizer)
         self.ema = self.build_ema(self.model)
