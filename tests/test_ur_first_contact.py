@@ -18,7 +18,7 @@ from diffusion_policy.env.real.ur10e_controller import (
     STATUS_FAULT, STATUS_HOMING, STATUS_NEEDS_HOME, QueueFull, RobotConfig, UR10eController,
     describe_state, fault_names)
 
-from fake_ur_loop import START, _cmds, loop_factory, run_cycles, servo_calls  # noqa: F401
+from fake_ur_loop import KEEPALIVE, START, _cmds, loop_factory, run_cycles, servo_calls  # noqa: F401
 
 TOOL = (0.0, 0.0, 0.20, 0.0, 0.0, 0.0)
 DOWN = (math.pi, 0.0, 0.0)
@@ -378,3 +378,67 @@ def test_state_is_stamped_on_the_monotonic_clock(loop_factory):
     s = loop.ring.get_last()
     assert abs(float(s["timestamp"]) - time.monotonic()) < 0.5
     assert abs(float(s["cycle_start_s"]) - time.monotonic()) < 0.5
+
+
+# ------------------------------------------------------------------------------------------------
+# 8. the rehang, played through the servo loop
+# ------------------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("profile", [
+    {},  # what the real cell plays by default: rest-to-rest segments at 0.25 m/s
+    {"profile": "timed", "speed_scale": 0.25, "swing_period_s": 0.9},  # 0.25 m/s: the loop's 0.3 cap
+    # the opt-in fast settings (docs/results/cycle_time_flowing_v2_amd_epyc_avx2): the plan asks
+    # 0.55 m/s of the main move, the loop caps it at 0.3 and catches up before the slots
+    {"profile": "timed", "speed_scale": 0.55, "swing_period_s": 0.9, "hook_dwell_s": 0.1},
+], ids=["segments", "timed_x0.25", "timed_x0.55"])
+def test_the_rehang_plays_through_the_servo_loop_on_time_within_the_ur10e_joint_limits(
+        loop_factory, monkeypatch, profile):
+    """The hybrid controller's rehang, as the real cell feeds it (10 Hz targets handed over
+    ``lead_s`` ahead), through the 250 Hz servo loop on its own clock (one cycle a servo period,
+    as the controller process runs it): every commanded TCP position, solved through the UR10e's
+    kinematics, stays within its joint speed and acceleration limits, the arm is never
+    protectively stopped, the TCP is on the hook when the jaws open (they open on the plan's
+    clock, wherever the arm is), and the last waypoint is reached within 10 % of the plan's time."""
+    from diffusion_policy.action import RehangConfig, RehangTrajectory
+    from diffusion_policy.control.trajectory import MotionLimits, check_joint_limits
+    from diffusion_policy.env.real import ur10e_controller
+
+    grasp = (0.80, 0.05, 0.05)
+    traj = RehangTrajectory(grasp, RehangConfig(**profile))  # planned first: the robot's watchdog
+    times, actions = traj.sample(0.1)  # runs on the wall clock from the connection on
+    clock = [1000.0]
+    monkeypatch.setattr(ur10e_controller, "now_s", lambda: clock[0])
+    loop, robot = loop_factory(fake=dict(start_tcp_pose=(*grasp, *DOWN)))
+    dt = loop.cfg.dt_s
+    lead_s, t0 = 0.25, clock[0] + 0.3
+    stamps, pending = t0 + times, list(range(len(times)))
+    end = np.asarray(actions[-1, :3])
+    path, reached = [], None
+    while clock[0] < t0 + 1.3 * traj.duration_s + 1.0:
+        due = [i for i in pending if stamps[i] <= clock[0] + lead_s]
+        pending = pending[len(due):]
+        rows = [(CMD_SCHEDULE, actions[i, :3], stamps[i]) for i in due]
+        loop.cycle(_cmds(*rows) if rows else KEEPALIVE)
+        path.append(loop.limiter.pos.copy())
+        clock[0] += dt
+        if not pending and np.linalg.norm(path[-1] - end) < 1e-3:
+            reached = clock[0] - t0
+            break
+    assert not robot.protective_stopped and not loop.status & STATUS_FAULT, (
+        sorted(loop.faults))
+    assert reached is not None, "the arm never reached the rehang's last waypoint"
+    assert reached <= 1.1 * traj.duration_s, (reached, traj.duration_s)
+    # the commanded path (one servoL a period), resampled every 20 ms, in joint space
+    p = np.asarray(path)
+    t = np.arange(len(p)) * dt
+    grid = np.arange(0.0, t[-1], 0.02)
+    chk = check_joint_limits(grid, np.stack([np.interp(grid, t, p[:, k]) for k in range(3)], 1),
+                             MotionLimits())
+    assert chk.within, (chk.max_speed_frac, chk.max_accel_frac)
+    k_open = int(round((0.3 + traj.waypoint_times_s[traj.names.index("hook")]) / dt))
+    assert np.linalg.norm(p[k_open] - traj.waypoints[traj.names.index("hook"), :3]) < 2e-3
+    # within the loop's speed cap the arm follows the plan (measured: 12 mm and 9 mm at most,
+    # the blend window's smoothing); the x0.55 plan is left up to 124 mm behind mid-transfer
+    lag = np.linalg.norm(p - traj.at(t - 0.3)[:, :3], axis=1)
+    if profile.get("speed_scale", 0.25) <= 0.25:
+        assert lag.max() < 0.02, lag.max()
