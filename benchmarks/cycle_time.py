@@ -31,6 +31,8 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import numpy as np
 
+from diffusion_policy.control.scripted_expert import add_expert_args, expert_kwargs  # noqa: E402
+
 PICK_PHASES = ("approach", "descent", "close")
 REHANG_PHASES = ("lift", "transfer", "hook")
 AFTER_PHASES = ("release", "withdraw")
@@ -162,13 +164,11 @@ def run_agent(target: str, args) -> tuple[str, list[dict], float]:
                        seed=args.seed, n_workers=args.workers, progress=False,
                        controller={"max_pick_time_s": args.max_pick_time})
     agent = runner.agent_spec(target)
-    pace = getattr(args, "expert_pace", None)
-    if agent.kind == "scripted" and (getattr(args, "expert_speed", 1.0) != 1.0 or pace):
+    if agent.kind == "scripted" and expert_kwargs(args):
         import dataclasses
 
-        agent = dataclasses.replace(agent, expert_kwargs={
-            **dict(agent.expert_kwargs), "speed_scale": getattr(args, "expert_speed", 1.0),
-            **({"pace": pace} if pace else {})})
+        agent = dataclasses.replace(agent, expert_kwargs={**dict(agent.expert_kwargs),
+                                                          **expert_kwargs(args)})
     name = agent.method_name
     spec = WorkerSpec(agent=agent, cell_cfg=runner.cell_config_for(agent),
                       controller_cfg=runner.controller_cfg)
@@ -231,12 +231,7 @@ def main(argv=None) -> int:
                    help="x-y distance to the grasp point that ends the approach (m)")
     p.add_argument("--out", default=None, help="folder for cycle_time.json and cycle_time.png "
                                                "(default data/outputs/cycle_time/<date>_<time>)")
-    p.add_argument("--expert-speed", type=float, default=1.0,
-                   help="the scripted expert's speed_scale (its operators' speeds times this)")
-    p.add_argument("--expert-pace", choices=["operator", "flowing"], default=None,
-                   help="how the scripted expert joins its phases (default: the expert's own, "
-                        "operator, as in cell v2's demos; flowing: it reacts while the arm "
-                        "settles and fires the two valves without waits between them)")
+    add_expert_args(p)
     p.add_argument("--cell", action="append", default=[], metavar="KEY=VALUE",
                    help="sim cell config override, repeatable (e.g. rehang.profile=timed, "
                         "rehang.swing_period_s=0.9, max_step_m=0.1)")

@@ -33,10 +33,7 @@ def main(argv=None) -> int:
                    help="rehang.swing_period_s (0: unshaped); the simulated birds swing at ~0.9 s")
     p.add_argument("--cell", action="append", default=[], metavar="KEY=VALUE",
                    help="more sim cell overrides (as cycle_time.py --cell)")
-    p.add_argument("--expert-speed", type=float, default=1.0,
-                   help="the scripted expert's speed_scale for the picks (as cycle_time.py)")
-    p.add_argument("--expert-pace", choices=["operator", "flowing"], default=None,
-                   help="the scripted expert's pace for the picks (as cycle_time.py)")
+    ct.add_expert_args(p)  # the picks' expert, as cycle_time.py takes it
     p.add_argument("--no-segments", action="store_true", help="skip the segments reference point")
     p.add_argument("--out", required=True, help="folder for sweep.json and sweep.png")
     args = p.parse_args(argv)

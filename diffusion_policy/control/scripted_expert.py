@@ -93,6 +93,25 @@ def draw_operator(rng: np.random.Generator, speed_scale: float = 1.0,
     return ExpertParams(**drawn, **PACES[pace])
 
 
+def add_expert_args(parser) -> None:
+    """The command-line flags that choose the expert's speed and pace (``--expert-speed``,
+    ``--expert-pace``), as the demo generator and the cycle-time benchmarks take them."""
+    parser.add_argument("--expert-speed", type=float, default=1.0,
+                        help="the scripted expert's speed_scale (its operators' speeds times this)")
+    parser.add_argument("--expert-pace", choices=sorted(PACES), default=None,
+                        help="how the scripted expert joins its phases (default: its own, "
+                             "operator, as in cell v2's demos; flowing: it reacts while the arm "
+                             "settles and fires the two valves without waits between them)")
+
+
+def expert_kwargs(args) -> dict:
+    """``ScriptedExpert`` keywords from those flags (empty: the expert's defaults)."""
+    if not args.expert_speed > 0:
+        raise SystemExit(f"error: --expert-speed must be positive, got {args.expert_speed}")
+    out = {"speed_scale": float(args.expert_speed)} if args.expert_speed != 1.0 else {}
+    return {**out, **({"pace": args.expert_pace} if args.expert_pace else {})}
+
+
 @dataclass
 class _Geometry:
     """Where the jaws must go this step, from the leg points seen now."""

@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import collections
 import datetime as _dt
+import json
 import os
 import sys
 import time
@@ -21,6 +22,7 @@ from typing import Iterator, Sequence
 
 import numpy as np
 
+from diffusion_policy.control.scripted_expert import add_expert_args, expert_kwargs
 from diffusion_policy.scripts import check_episode_args
 from diffusion_policy.env.base import RGB_KEYS
 from diffusion_policy.env.sim_protocol import SEED_SETS
@@ -232,39 +234,23 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
                    help="sim cell config override, repeatable, as benchmarks/cycle_time.py takes "
                         "them (e.g. rehang.profile=timed); recorded with each demo, and a store "
                         "holds one set of them")
-    p.add_argument("--expert-speed", type=float, default=1.0,
-                   help="the scripted expert's speed_scale (its operators' speeds times this)")
-    p.add_argument("--expert-pace", choices=["operator", "flowing"], default=None,
-                   help="how the scripted expert joins its phases (default: its own, operator)")
+    add_expert_args(p)
     p.add_argument("--cell-factory", default=DEFAULT_CELL_FACTORY, help=argparse.SUPPRESS)
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     args = p.parse_args(argv)
     check_episode_args(p, args)
     if args.image_size < 8:
         p.error("--image-size must be at least 8")
-    if not args.expert_speed > 0:
-        p.error(f"--expert-speed must be positive, got {args.expert_speed}")
     from diffusion_policy.common.config import dotlist_overrides
 
     args.cell_overrides = dotlist_overrides(args.cell)
+    args.expert_kwargs = expert_kwargs(args)
     return args
-
-
-def expert_kwargs(args: argparse.Namespace) -> dict:
-    """The scripted expert's keywords beyond its style (empty: its defaults, as before)."""
-    out = {}
-    if args.expert_speed != 1.0:
-        out["speed_scale"] = float(args.expert_speed)
-    if args.expert_pace:
-        out["pace"] = args.expert_pace
-    return out
 
 
 def store_recipe(rb) -> set[str]:
     """The distinct (cell overrides, expert keywords) a store's episodes were recorded with, as
     JSON strings (episodes from before these were recorded count as none)."""
-    import json
-
     return {json.dumps([m.get("cell_overrides") or {}, m.get("expert_kwargs") or {}], sort_keys=True)
             for m in rb.episodes_meta}
 
@@ -326,9 +312,7 @@ def main(argv: Sequence[str] | None = None) -> int:
               file=sys.stderr)
         return 2
     recipe = store_recipe(rb)
-    import json
-
-    mine = json.dumps([args.cell_overrides, expert_kwargs(args)], sort_keys=True)
+    mine = json.dumps([args.cell_overrides, args.expert_kwargs], sort_keys=True)
     if recipe and recipe != {mine}:
         print(f"error: {out} holds demos recorded with other --cell / --expert-* settings "
               f"({', '.join(sorted(recipe))}; this run: {mine}); one store holds one recipe: "
@@ -349,7 +333,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     plan = DemoPlan(quota, start, max_attempts)
-    spec = WorkerSpec(agent=AgentSpec("scripted", style=args.style, expert_kwargs=expert_kwargs(args)),
+    spec = WorkerSpec(agent=AgentSpec("scripted", style=args.style, expert_kwargs=args.expert_kwargs),
                       cell_cfg=cell_config(args), cell_factory=args.cell_factory)
     failures: dict[str, collections.Counter] = collections.defaultdict(collections.Counter)
     t0 = time.perf_counter()
@@ -385,7 +369,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             pick_time_s=rec.get("pick_time_s"), total_time_s=rec.get("total_time_s"),
             cameras=list(args.cameras), image_size=args.image_size,
             **({"cell_overrides": args.cell_overrides} if args.cell_overrides else {}),
-            **({"expert_kwargs": expert_kwargs(args)} if expert_kwargs(args) else {}))
+            **({"expert_kwargs": args.expert_kwargs} if args.expert_kwargs else {}))
         rb.add_episode(steps, meta)
         if bar is not None:
             bar.update(1)

@@ -220,8 +220,8 @@ class ChicGraspEnv(ManipulationEnv):
         self.controller_decimation = max(1, int(controller_decimation))
         self.target_interpolation = target_interpolation
         self._substep = 0
-        self._goal_from = None  # linear: where this control step's target ramps from
-        self._goal_last = None  # the last goal the OSC was given (base frame)
+        self._goal_last = None  # the last control step's target (base frame): linear ramps from it
+        self._ramp = None  # this control step's (start, target - start, substeps)
         self.geometry = geometry or CellGeometry()
         if has_offscreen_renderer is None:
             has_offscreen_renderer = use_camera_obs
@@ -276,7 +276,7 @@ class ChicGraspEnv(ManipulationEnv):
 
     def _reset_internal(self):
         super()._reset_internal()
-        self._goal_from = self._goal_last = None  # a new episode's first target is not ramped
+        self._goal_last = None  # a new episode's first target is not ramped
 
     def _pre_action(self, action, policy_step=False):
         # robosuite recomputes the OSC torques every 2 ms physics step, which is most of a control
@@ -285,24 +285,23 @@ class ChicGraspEnv(ManipulationEnv):
         # `linear` ramps the position goal from the previous step's target to this one over the
         # control step, as a servo interpolator does between timestamped targets (a 10 Hz step
         # target would kick the OSC with kp times the whole step at every control tick)
-        if policy_step:
+        if policy_step:  # this control step's goal: from where the last one ended to its target
             self._substep = 0
-            self._goal_from = self._goal_last
+            target = np.array(action[:3], dtype=np.float64)
+            start = self._goal_last if self.target_interpolation == "linear" else None
+            start = target if start is None else start
+            self._ramp = (start, target - start,
+                          max(1, int(round(self.control_timestep / self.model_timestep))))
+            self._goal_last = target  # the ramp always ends on it (alpha reaches 1 by the step's end)
         if self._substep % self.controller_decimation == 0:
-            if self.target_interpolation == "linear" and self._goal_from is not None:
-                n = max(1, int(round(self.control_timestep / self.model_timestep)))
-                alpha = min(1.0, (self._substep + self.controller_decimation) / n)
-                goal = self._goal_from + alpha * (np.asarray(action[:3], dtype=np.float64) - self._goal_from)
-                if policy_step:  # set_goal takes the ramp's first point with the orientation
-                    action = np.array(action, dtype=np.float64)
-                    action[:3] = goal
-                else:
-                    self.robots[0].part_controllers["right"].goal_pos = goal
-                super()._pre_action(action, policy_step)
-                self._goal_last = goal
-            else:
-                super()._pre_action(action, policy_step)
-                self._goal_last = np.array(action[:3], dtype=np.float64)
+            start, delta, n = self._ramp
+            goal = start + min(1.0, (self._substep + self.controller_decimation) / n) * delta
+            if policy_step:  # set_goal takes the ramp's first point with the orientation
+                action = np.array(action, dtype=np.float64)
+                action[:3] = goal
+            elif self.target_interpolation == "linear":
+                self.robots[0].part_controllers["right"].goal_pos = goal
+            super()._pre_action(action, policy_step)
         self._substep += 1
 
     def reward(self, action=None):
