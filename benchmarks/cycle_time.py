@@ -7,6 +7,7 @@ success >= 95 %; a learned policy's: median <= 6 s at >= 90 %); never gates CI.
 
     python benchmarks/cycle_time.py --out data/outputs/cycle_time                       # expert, test seeds
     python benchmarks/cycle_time.py --checkpoint <run>/checkpoints/latest.ckpt --expert --n 50 --out ...
+    python benchmarks/cycle_time.py --real-cell 5 --n 5 --out ...   # also on the real stack (sim hardware)
 
 Phases, from the executed commands (the same definition for any agent):
 - approach: first action until the commanded TCP is within ``--near-m`` (3 cm) of the grasp point
@@ -16,6 +17,13 @@ Phases, from the executed commands (the same definition for any agent):
 - lift, transfer (retreat, transfer and approach segments), hook (down into the slots and the
   hook dwell): the scripted rehang, timed by its own trajectory; release (the release dwell) and
   withdraw follow the cycle's end and are drawn hatched.
+
+``--real-cell N`` also plays the scripted expert through the real cell's stack on simulated
+hardware (``RealCell(robot=sim)``: the UR10e controller process servoing at 250 Hz, the jaw board
+on its serial link, the sim cell stepped in real time), on the first N seeds of each exemplar,
+reading the bird from the simulator (privileged, as the expert does in the sim cell). Both cells
+are then timed the same way, by the simulator's judge: first action to the moment the jaws open
+at the shackle (``release_time_s``), and compared episode by episode (target: within 10 %).
 """
 from __future__ import annotations
 
@@ -100,7 +108,8 @@ def episode_timing(record: dict, actions: np.ndarray, dt: float, rehang_cfg, nea
     out = {"exemplar": record["exemplar"], "seed": int(record["seed"]),
            "success": bool(record.get("success")), "failure_reason": record.get("failure_reason"),
            "stable_grasp": bool(record.get("stable_grasp")),
-           "pick_s": float(record.get("pick_time_s") or 0.0)}
+           "pick_s": float(record.get("pick_time_s") or 0.0),
+           "released_s": judge_cycle_s(record, dt)}
     if out["stable_grasp"] and record.get("grasp_pos") is not None and len(actions):
         out.update(pick_phases(actions, dt, near_m))
         from diffusion_policy.action import RehangTrajectory
@@ -111,6 +120,20 @@ def episode_timing(record: dict, actions: np.ndarray, dt: float, rehang_cfg, nea
         out["rehang_s"] = sum(out[p] for p in REHANG_PHASES)
         out["cycle_s"] = out["pick_s"] + out["rehang_s"]
     return out
+
+
+def judge_cycle_s(record: dict, dt: float) -> float | None:
+    """First action to the release at the shackle as the simulator's judge saw it: the jaws'
+    ``release_time_s`` (sim clock) less the start of the first executed action (the first commanded
+    step's stamp less one control period, on the cell's clock). A real cell on simulated hardware
+    reports the judge under ``sim_info``, with ``clock_at_sim_zero_s`` putting its clock on the
+    sim's. None without a release."""
+    info = record.get("info") or {}
+    info = info.get("sim_info", info)
+    rel, cmds = info.get("release_time_s"), record.get("commanded_jaws") or []
+    if rel is None or not len(cmds):
+        return None
+    return float(rel) - (float(cmds[0][0]) - dt - float(info.get("clock_at_sim_zero_s", 0.0)))
 
 
 def summarize(timings: list[dict]) -> dict:
@@ -191,6 +214,68 @@ def run_agent(target: str, args) -> tuple[str, list[dict], float]:
     return name, timings, time.perf_counter() - t0
 
 
+def run_real_cell(args, n: int) -> list[dict]:
+    """The scripted expert on the real stack with simulated hardware, the first ``n`` seeds of
+    each exemplar (the seeds the sim cell ran): one record per episode, timed by the judge."""
+    from tqdm import tqdm
+
+    from diffusion_policy.control.hybrid import HybridConfig, HybridController
+    from diffusion_policy.control.scripted_expert import ScriptedExpert
+    from diffusion_policy.env.real.real_cell import RealCell
+    from diffusion_policy.env.real.sim_hardware import WithGroundTruth
+    from diffusion_policy.env_runner.sim_runner import SimRunner
+
+    runner = SimRunner(cell={}, exemplars=args.exemplars, n_episodes_per_exemplar=n,
+                       seed_set=args.seeds, seed=args.seed, n_workers=1, progress=False)
+    # no cameras: the expert does not look, and on 2 cores their renders would take the sim's
+    # real-time budget; the arm, the jaws and the cell's clock are what is timed
+    cfg = dict(robot="sim", cameras=[], sim_hardware=dict(cell=cell_overrides(args.cell)))
+    out = []
+    with RealCell(cfg) as cell:
+        dt = cell.control_dt_s
+        ctrl = HybridController(cell, HybridConfig(max_pick_time_s=args.max_pick_time,
+                                                   timing="timed"))
+        slip0 = 0.0
+        for task in tqdm(runner.tasks(), desc="cycle real cell (sim hardware)", unit="ep",
+                         disable=args.no_progress):
+            expert = ScriptedExpert(seed=int(task.seed), control_dt_s=dt, **expert_kwargs(args))
+            res = ctrl.run_episode(WithGroundTruth(expert, cell.sim), seed=int(task.seed),
+                                   reset_options={"exemplar": task.exemplar})
+            rec = res.to_dict()
+            sim = rec["info"]["sim_info"]
+            out.append({
+                "exemplar": task.exemplar, "seed": int(task.seed), "success": bool(sim["success"]),
+                "failure_reason": sim.get("failure_reason"), "pick_s": res.pick_time_s,
+                "released_s": judge_cycle_s(rec, dt),
+                "realtime_slip_s": float(sim["realtime_slip_s"]) - slip0,
+                "faults": rec["info"]["faults"],
+                "n_step_limited": rec["info"].get("n_step_limited")})
+            slip0 = float(sim["realtime_slip_s"])
+    return out
+
+
+def compare_real(sim_timings: list[dict], real: list[dict], tol: float = 0.10) -> dict:
+    """The real stack's judge-timed cycles against the sim cell's on the same seeds."""
+    sim = {(t["exemplar"], t["seed"]): t for t in sim_timings}
+    pairs = [(sim[(r["exemplar"], r["seed"])], r) for r in real
+             if (r["exemplar"], r["seed"]) in sim]
+    both = [(s, r) for s, r in pairs if s["success"] and r["success"]
+            and s["released_s"] is not None and r["released_s"] is not None]
+    rel = np.array([r["released_s"] / s["released_s"] - 1.0 for s, r in both])
+    med_s = float(np.median([s["released_s"] for s, _ in both])) if both else None
+    med_r = float(np.median([r["released_s"] for _, r in both])) if both else None
+    res = {"n": len(pairs), "n_success_sim": sum(s["success"] for s, _ in pairs),
+           "n_success_real": sum(r["success"] for _, r in pairs), "n_both": len(both),
+           "median_cycle_sim_s": med_s, "median_cycle_real_s": med_r,
+           "median_diff": None if not both else med_r / med_s - 1.0,
+           "max_abs_episode_diff": float(np.abs(rel).max()) if both else None,
+           "max_realtime_slip_s": max((r["realtime_slip_s"] for r in real), default=0.0),
+           "tolerance": tol}
+    res["within"] = bool(both) and abs(res["median_diff"]) <= tol \
+        and res["max_abs_episode_diff"] <= tol
+    return res
+
+
 def plot(results: dict, path: Path) -> None:
     from diffusion_policy.common.eval_report import _atomic_savefig, _pyplot, exemplar_labels
 
@@ -235,12 +320,18 @@ def main(argv=None) -> int:
     p.add_argument("--cell", action="append", default=[], metavar="KEY=VALUE",
                    help="sim cell config override, repeatable (e.g. rehang.profile=timed, "
                         "rehang.swing_period_s=0.9, max_step_m=0.1)")
+    p.add_argument("--real-cell", type=int, default=0, metavar="N",
+                   help="also run the scripted expert on the real stack with simulated hardware "
+                        "(real time: ~20 s an episode) on the first N seeds of each exemplar, and "
+                        "compare its judge-timed cycles with the sim cell's (needs --n >= N)")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
     args.exemplars = [e.strip() for e in args.exemplars.split(",") if e.strip()]
     if args.n < 1 or not args.exemplars:
         p.error("--n must be at least 1 and --exemplars not empty")
-    targets = (["scripted"] if args.expert or not args.checkpoint else []) + (
+    if not 0 <= args.real_cell <= args.n:
+        p.error(f"--real-cell {args.real_cell}: use 0..--n ({args.n}); it runs the sim cell's seeds")
+    targets = (["scripted"] if args.expert or args.real_cell or not args.checkpoint else []) + (
         [args.checkpoint] if args.checkpoint else [])
     from diffusion_policy.accel.isa import cpu_summary
     from diffusion_policy.common.eval_report import atomic_write_json
@@ -257,6 +348,11 @@ def main(argv=None) -> int:
             name, timings, wall = run_agent(target, args)
             results[name] = {"target": target, "episodes": timings, "summary": summarize(timings),
                              "wall_time_s": wall}
+        real = None
+        if args.real_cell:
+            real = {"episodes": run_real_cell(args, args.real_cell)}
+            expert = next(r for r in results.values() if r["target"] == "scripted")
+            real["comparison"] = compare_real(expert["episodes"], real["episodes"])
     except (FileNotFoundError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -279,6 +375,28 @@ def main(argv=None) -> int:
                   f"-> {'within' if ok else 'EXCEEDED'}")
     for line in verdicts(results):
         print(line)
+    if real is not None:
+        c = real["comparison"]
+        for r in real["episodes"]:
+            print(f"real cell {r['exemplar']} seed {r['seed']}: "
+                  f"{'success' if r['success'] else r['failure_reason']}, cycle (judge) "
+                  + ("-" if r["released_s"] is None else f"{r['released_s']:.2f} s")
+                  + f", real-time slip {r['realtime_slip_s']:.2f} s"
+                  + (f", faults {r['faults']}" if r["faults"] else ""))
+        if c["n_both"]:
+            print(f"real stack on sim hardware vs sim cell, scripted expert, {c['n_both']} of "
+                  f"{c['n']} seeds successful on both (sim {c['n_success_sim']}, real "
+                  f"{c['n_success_real']}): median cycle (judge: first action -> jaws open at the "
+                  f"shackle) {c['median_cycle_real_s']:.2f} s vs {c['median_cycle_sim_s']:.2f} s "
+                  f"({100 * c['median_diff']:+.1f} %), largest episode difference "
+                  f"{100 * c['max_abs_episode_diff']:.1f} % -> within 10 %: "
+                  f"{'PASS' if c['within'] else 'FAIL'}")
+        else:
+            print(f"real stack on sim hardware: no seed succeeded on both cells ({c}) -> FAIL")
+        if c["max_realtime_slip_s"] > 0.05:
+            print(f"warning: the sim hardware fell behind real time by up to "
+                  f"{c['max_realtime_slip_s']:.2f} s in an episode (a busy machine): those "
+                  "cycles are longer by up to that much")
     plot(results, out / "cycle_time.png")
     atomic_write_json(out / "cycle_time.json", {
         "command": "python benchmarks/cycle_time.py " + " ".join(sys.argv[1:] if argv is None else argv),
@@ -288,7 +406,7 @@ def main(argv=None) -> int:
         "expert_pace": args.expert_pace,
         "targets": {"expert": TARGETS, "learned": LEARNED_TARGETS},
         "finished_at": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
-        "results": results})
+        "results": results, "real_cell": real})
     print(f"wrote {out / 'cycle_time.json'} and {out / 'cycle_time.png'}")
     return 0
 

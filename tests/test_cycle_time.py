@@ -59,3 +59,29 @@ def test_verdicts_hold_each_agent_to_its_own_targets():
     expert, learned = ct.verdicts(res)
     assert "scripted expert" in expert and expert.split(": ")[-1].startswith("FAIL (0/1")
     assert "learned policy" in learned and "PASS (1/1" in learned
+
+
+def test_the_judge_times_a_cycle_on_either_cell_clock_and_the_comparison_pairs_seeds():
+    # sim cell: the first command is stamped one period after the start (t = 0.1), the jaws open
+    # at the shackle at 14.0 s -> a 14.0 s cycle; a real cell stamps on its own clock, and the sim
+    # hardware says which real-clock time its t = 0 was
+    sim = {"commanded_jaws": [[0.1, 0, 0], [0.2, 0, 0]], "info": {"release_time_s": 14.0}}
+    assert ct.judge_cycle_s(sim, 0.1) == pytest.approx(14.0)
+    real = {"commanded_jaws": [[1000.6, 0, 0]],
+            "info": {"sim_info": {"release_time_s": 15.5, "clock_at_sim_zero_s": 1000.0}}}
+    assert ct.judge_cycle_s(real, 0.1) == pytest.approx(15.5 - 0.5)
+    assert ct.judge_cycle_s({"commanded_jaws": [[0.1, 0, 0]], "info": {}}, 0.1) is None
+
+    def ep(ex, seed, ok, t):
+        return {"exemplar": ex, "seed": seed, "success": ok, "released_s": t,
+                "realtime_slip_s": 0.0}
+
+    sims = [ep("chi_1", 1, True, 10.0), ep("chi_1", 2, True, 10.0), ep("chi_2", 1, False, None)]
+    c = ct.compare_real(sims, [ep("chi_1", 1, True, 10.5), ep("chi_1", 2, True, 10.9),
+                               ep("chi_2", 1, True, 12.0)])
+    assert (c["n"], c["n_both"], c["n_success_sim"], c["n_success_real"]) == (3, 2, 2, 3)
+    assert c["median_diff"] == pytest.approx(0.07) and c["max_abs_episode_diff"] == pytest.approx(0.09)
+    assert c["within"]
+    c = ct.compare_real(sims, [ep("chi_1", 1, True, 10.5), ep("chi_1", 2, True, 11.2)])
+    assert not c["within"]  # one episode 12 % slower fails it, though the median is within
+    assert not ct.compare_real(sims, [ep("chi_1", 1, False, None)])["within"]

@@ -328,6 +328,36 @@ def test_timed_execution_fires_the_stable_grasp_on_executed_steps():
         [c for c in result.commanded_jaws if c[0] > result.commanded_jaws[result.n_pick_steps - 1][0]])
 
 
+def test_timed_execution_observes_once_a_period_when_frames_are_older_than_a_period():
+    """A one-step agent (the scripted expert on the real stack) with frames 150 ms old: each frame's
+    first action is already due, and re-observing at the frame's stamp + one period would infer on
+    the same frame again at once. The loop observes once a period, one action each."""
+    class OldFrames(ClockCell):
+        def get_obs(self):
+            obs = super().get_obs()
+            obs["timestamp"] = np.array([self.t - 0.15])
+            return obs
+
+    class OneStep:
+        calls = 0
+
+        def reset(self):
+            pass
+
+        def act(self, obs):
+            OneStep.calls += 1
+            assert OneStep.calls < 1000, "re-inferring the same frame in a tight loop"
+            p = obs["robot_eef_pos"][-1]
+            return np.array([[p[0] + 0.01, p[1], p[2], 0, 0]])
+
+    cell = OldFrames()
+    result = HybridController(cell, HybridConfig(max_pick_time_s=3.0, settle_s=0.0,
+                                                 timing="timed")).run_episode(OneStep())
+    assert OneStep.calls == pytest.approx(30, abs=2)  # 3 s at 10 Hz
+    assert result.n_pick_steps == pytest.approx(30, abs=2)
+    assert result.timing["max_gap_periods"] <= 1.0 + 1e-9
+
+
 # ------------------------------------------------------------------------------------------------
 # 6. the command queue has one producer: every thread goes through one lock
 # ------------------------------------------------------------------------------------------------

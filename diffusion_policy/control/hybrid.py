@@ -251,6 +251,7 @@ class TimedPick:
         while True:
             if t_next_obs is not None:
                 cell.wait_until(t_next_obs)
+            t_taken = cell.now()
             obs = cell.get_obs()
             log_applied(obs, applied)
             t_obs = float(np.asarray(obs["timestamp"]).reshape(-1)[-1])
@@ -284,8 +285,13 @@ class TimedPick:
             self.obs_to_action_s.append(float(ts[0] - t_obs))
             if fired or n_pick + len(ts) >= max_steps:
                 break
-            t_next_obs = t_obs + dt * min(self._steps_per_inference(n_chunk),
-                                          int(round((ts[-1] - t_obs) / dt)))
+            # from the frame's stamp; but never sooner than a period after this observation was
+            # taken: a frame older than the steps it was to cover (a camera's latency, a one-step
+            # agent) would be observed and inferred on again at once, and a stateful agent (the
+            # scripted expert) would then advance several steps per control period
+            t_next_obs = max(t_obs + dt * min(self._steps_per_inference(n_chunk),
+                                              int(round((ts[-1] - t_obs) / dt))),
+                             t_taken + dt)
         if len(self.plan_t):  # the rest of the last plan runs out
             cell.wait_until(float(self.plan_t[-1]))
             n, last = self._commit(np.inf, commanded)

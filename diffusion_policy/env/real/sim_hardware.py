@@ -33,6 +33,13 @@ SIM_STOP, SIM_RESET, SIM_PULL_CABLE, SIM_PLUG_CABLE, SIM_STALL_CAMERA, SIM_RESUM
     SIM_COLLISION, SIM_INFO, SIM_STOP_PROGRAM = range(9)
 SIM_CMD_SPECS = make_specs({"cmd": np.int64(0), "arg": np.int64(0), "seed": np.int64(-1),
                             "text": np.zeros((), "S64")})
+# The simulator's ground truth of the bird, published with every physics step: privileged state
+# a real cell does not have, for the scripted expert and tests on simulated hardware only.
+SIM_TRUTH_SPECS = make_specs({"oracle_left_leg_pos": np.zeros(3), "oracle_right_leg_pos": np.zeros(3),
+                              "oracle_carcass_pos": np.zeros(3), "oracle_carcass_quat": np.zeros(4),
+                              "sim_time_s": 0.0, "timestamp": 0.0})
+SIM_TRUTH_SPECS_KEYS = ("oracle_left_leg_pos", "oracle_right_leg_pos", "oracle_carcass_pos",
+                        "oracle_carcass_quat")
 
 
 @dataclass
@@ -65,6 +72,7 @@ class SimHardwareHandles:
     rehang: dict  # RehangConfig fields of the simulated cell (its shackle)
     workspace_low_m: tuple
     workspace_high_m: tuple
+    truth: object = None  # RingHandle of the ground-truth ring (SIM_TRUTH_SPECS)
 
 
 def _camera_specs(hw) -> tuple:
@@ -76,14 +84,14 @@ class _SimServer:
     """The loop inside the sim hardware process."""
 
     def __init__(self, cfg: SimHardwareConfig, targets: SharedRing, state: SharedRing,
-                 cams: dict, commands: SharedCommandQueue, replies):
+                 cams: dict, commands: SharedCommandQueue, replies, truth: SharedRing):
         from diffusion_policy.env.real.fake_arduino import FakeArduinoProcess
         from diffusion_policy.env.sim import make_sim_cell
 
         self.cfg = cfg
         self.cell = make_sim_cell(cfg.cell)
         self.cell.reset(seed=cfg.seed)
-        self.targets, self.state, self.cams = targets, state, cams
+        self.targets, self.state, self.cams, self.truth = targets, state, cams, truth
         self.commands, self.replies = commands, replies
         self.link_dir = tempfile.mkdtemp(prefix="chicgrasp-simjaws-")
         # the board in its own process: physics holding this process's GIL cannot delay it
@@ -118,6 +126,9 @@ class _SimServer:
                         "timestamp": t_wall,
                         "protective_stopped": int(self.protective_since is not None),
                         "program_running": int(self.program_running)})
+        if "oracle_left_leg_pos" in obs:
+            self.truth.put({**{k: obs[k][-1] for k in SIM_TRUTH_SPECS_KEYS},
+                            "sim_time_s": self.cell.now(), "timestamp": t_wall})
         for key, ring in self.cams.items():
             if key not in self.stalled:
                 ring.put({"rgb": obs[key][-1], "timestamp": t_wall,
@@ -156,6 +167,9 @@ class _SimServer:
                 info = self.cell.info()
                 info["max_lag_s"] = self.max_lag_s
                 info["realtime_slip_s"] = self.slip_s
+                # the real cell's clock (monotonic) at the sim's time 0 of this episode: puts the
+                # sim's event times (release_time_s, ...) on the clock the real cell stamps with
+                info["clock_at_sim_zero_s"] = self.wall0
                 self.replies.put(("info", _plain(info)))
         return True
 
@@ -218,6 +232,32 @@ class _SimServer:
             pass
 
 
+class WithGroundTruth:
+    """A pick agent on simulated hardware that sees the bird as the simulator has it.
+
+    The scripted expert reads the leg points the simulated cell publishes (an operator who sees
+    the bird); the real cell's observation has only cameras, joints and jaws. This wrapper adds
+    the sim hardware's ground truth (``SimHardware.ground_truth`` at the observation's stamp) to
+    each observation, so the same expert can drive the real stack on simulated hardware: privileged
+    state, for benchmarks and tests of the stack, never for a real robot.
+    """
+
+    def __init__(self, agent, sim: "SimHardware"):
+        self.agent, self.sim = agent, sim
+
+    def reset(self) -> None:
+        self.agent.reset()
+
+    def act(self, obs: dict) -> np.ndarray:
+        # as the sim cell's observations, the bird at the instant the rest of it was observed
+        truth = self.sim.ground_truth(float(np.asarray(obs["timestamp"]).reshape(-1)[-1]))
+        n = len(np.asarray(obs["robot_eef_pos"]).reshape(-1, 3))
+        seen = dict(obs)
+        for k in SIM_TRUTH_SPECS_KEYS:
+            seen[k] = np.tile(np.asarray(truth[k], np.float32), (n, 1))
+        return self.agent.act(seen)
+
+
 def _plain(x):
     """JSON-friendly copy of an info dict (numpy scalars/arrays to Python)."""
     if isinstance(x, dict):
@@ -231,16 +271,16 @@ def _plain(x):
     return x
 
 
-def _sim_main(cfg, target_h, state_h, cam_hs, cmd_h, replies, parent_pid) -> None:
+def _sim_main(cfg, target_h, state_h, cam_hs, cmd_h, replies, parent_pid, truth_h) -> None:
     die_with_parent()
     stop = StopOnSignal()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
-    rings = [SharedRing.attach(target_h), SharedRing.attach(state_h)]
+    rings = [SharedRing.attach(target_h), SharedRing.attach(state_h), SharedRing.attach(truth_h)]
     cams = {k: SharedRing.attach(h) for k, h in cam_hs.items()}
     commands = SharedCommandQueue.attach(cmd_h)
     server = None
     try:
-        server = _SimServer(cfg, rings[0], rings[1], cams, commands, replies)
+        server = _SimServer(cfg, rings[0], rings[1], cams, commands, replies, rings[2])
         replies.put(("ready", server.handles()))
         server.run(stop, ParentWatch(parent_pid))
     except Exception as e:
@@ -270,6 +310,7 @@ class SimHardware:
         self.state = SharedRing.create(SIM_STATE_SPECS, hist)
         self.cam_rings = {k: SharedRing.create(_camera_specs(hw), hist) for k in self.cameras}
         self.commands = SharedCommandQueue.create(SIM_CMD_SPECS, 64)
+        self.truth = SharedRing.create(SIM_TRUTH_SPECS, hist)
         self._replies = self._ctx.Queue()
         self.handles: SimHardwareHandles | None = None
         # not a daemon: it starts the fake board's process; it still dies with us (PDEATHSIG)
@@ -277,15 +318,30 @@ class SimHardware:
             target=_sim_main, name="sim-hardware", daemon=False,
             args=(cfg, self.targets.handle, self.state.handle,
                   {k: r.handle for k, r in self.cam_rings.items()}, self.commands.handle,
-                  self._replies, os.getpid()))
+                  self._replies, os.getpid(), self.truth.handle))
 
     def start(self, timeout_s: float = 120.0) -> "SimHardware":
         self.process.start()
         kind, payload = self._reply("ready", timeout_s)
         self.handles = SimHardwareHandles(
             robot=SimRobotLink(self.targets.handle, self.state.handle),
-            cameras={k: r.handle for k, r in self.cam_rings.items()}, **payload)
+            cameras={k: r.handle for k, r in self.cam_rings.items()}, truth=self.truth.handle,
+            **payload)
         return self
+
+    def ground_truth(self, at_s: float | None = None) -> dict:
+        """The bird as the simulator had it at ``at_s`` (the real cell's clock; the physics step
+        nearest to it, default the newest): leg points, carcass pose, ``sim_time_s`` and
+        ``timestamp``. The privileged state the scripted expert reads in the simulated cell; only
+        simulated hardware has it. Raises where the cell publishes none (``include_oracle: false``)."""
+        if not self.truth.count:
+            raise RuntimeError("sim hardware: no ground truth published (the sim cell needs "
+                               "include_oracle: true)")
+        if at_s is None:
+            return {k: np.asarray(v) for k, v in self.truth.get_last().items()}
+        recent = self.truth.get_last_k(min(self.truth.count, self.truth.capacity - 1))
+        i = int(np.argmin(np.abs(recent["timestamp"] - float(at_s))))
+        return {k: np.asarray(v[i]) for k, v in recent.items()}
 
     def _reply(self, want: str, timeout_s: float):
         deadline = time.monotonic() + timeout_s
@@ -345,7 +401,7 @@ class SimHardware:
             if self.process.is_alive():
                 self.process.terminate()
                 self.process.join(timeout_s)
-        for r in [self.targets, self.state, *self.cam_rings.values(), self.commands]:
+        for r in [self.targets, self.state, *self.cam_rings.values(), self.commands, self.truth]:
             r.close()
         self._replies.close()
         self._replies.join_thread()
