@@ -10,6 +10,7 @@ import json
 import os
 import random
 import re
+import shutil
 import signal
 import subprocess
 import sys
@@ -477,6 +478,32 @@ def test_topk_keeps_the_best_k_and_reports_evictions():
     assert not topk.would_keep(0.1) and topk.would_keep(0.4)
     assert topk.add(0.4, "c") == ["a"]
     assert topk.best == {"value": 0.5, "path": "b"}
+
+
+def test_topk_of_a_copied_run_folder_ranks_and_evicts_only_its_own_files(tmp_path):
+    """A run folder copied (or moved) and resumed elsewhere: its ranking names the original's
+    files, and evicting them deleted the original run's checkpoints (seen when continuing a
+    finished run in a copy). It now ranks the copies in its own folder."""
+    src, dst = tmp_path / "run" / "checkpoints", tmp_path / "run_more" / "checkpoints"
+    src.mkdir(parents=True)
+    topk = TopKCheckpoints("test/success_rate", mode="max", k=2)
+    for epoch, value in ((149, 0.87), (199, 0.8)):
+        path = src / topk.filename(epoch, value)
+        path.write_bytes(b"weights")
+        topk.add(value, str(path))
+    state = topk.state_dict()
+    shutil.copytree(src, dst)
+    resumed = TopKCheckpoints("test/success_rate", mode="max", k=2)
+    resumed.load_state_dict(state, dst)
+    assert [Path(e["path"]).parent for e in resumed.entries] == [dst, dst]
+    evicted = resumed.add(0.9, str(dst / resumed.filename(249, 0.9)))
+    assert evicted == [str(dst / topk.filename(199, 0.8))]
+    assert sorted(p.name for p in src.iterdir()) == sorted(
+        [topk.filename(149, 0.87), topk.filename(199, 0.8)])  # the original run keeps its files
+    (dst / topk.filename(149, 0.87)).unlink()  # a ranked file gone from the copy: dropped
+    again = TopKCheckpoints("test/success_rate", mode="max", k=2)
+    again.load_state_dict(state, dst)
+    assert [Path(e["path"]).name for e in again.entries] == [topk.filename(199, 0.8)]
 
 
 # --------------------------------------------------------------------------------------------

@@ -193,13 +193,19 @@ class TopKCheckpoints:
         return {"monitor_key": self.monitor_key, "mode": self.mode, "k": self.k,
                 "entries": list(self.entries)}
 
-    def load_state_dict(self, state: Mapping) -> None:
+    def load_state_dict(self, state: Mapping, checkpoint_dir: Path | None = None) -> None:
         # A kill between saving a top-k file and publishing latest.ckpt can leave bookkeeping
         # that names a deleted file: keep only entries whose file still exists.
         if (state.get("monitor_key"), state.get("mode")) != (self.monitor_key, self.mode):
             self.entries = []  # ranked by another metric: start a fresh ranking
             return
-        self.entries = [dict(e) for e in state.get("entries", []) if Path(e["path"]).exists()]
+        entries = [dict(e) for e in state.get("entries", [])]
+        if checkpoint_dir is not None:
+            # the ranking is of this run's files: a run folder copied or moved elsewhere and
+            # resumed there ranks (and evicts) its own copies, never the files it came from
+            for e in entries:
+                e["path"] = str(Path(checkpoint_dir) / Path(e["path"]).name)
+        self.entries = [e for e in entries if Path(e["path"]).exists()]
 
 
 class JsonLinesLog:
@@ -448,7 +454,7 @@ class TrainWorkspace:
             self.ema.load_state_dict(st["ema"])
         self.optimizer.load_state_dict(st["optimizer"])
         self.lr_scheduler.load_state_dict(st["lr_scheduler"])
-        self.topk.load_state_dict(st["topk"])
+        self.topk.load_state_dict(st["topk"], self.checkpoint_dir)
         self.global_step = int(st["global_step"])
         self.epoch = int(st["epoch"])
         self.wandb_run_id = st.get("wandb_run_id")
