@@ -3,7 +3,11 @@
 #   python train.py --config-name=train_diffusion_unet_image +profile=cpu_diffusion_unet
 # Changes against the paper's setting, besides the image side (cpu_image.yaml):
 #   U-Net [256, 512, 1024] -> [64, 128, 256] (same three levels, FiLM conditioning, kernel 5);
-#   batch 32 -> 64 and lr 1e-4 -> 3e-4 (fewer, larger steps: 200 epochs instead of thousands).
+#   batch 32 -> 64 and lr 1e-4 -> 3e-4 (fewer, larger steps: 300 epochs instead of thousands).
+# Epochs: on 90 dev episodes the same run scored 83.3 % after 150 epochs, 87.8 % after 200 and
+# 91.1 % after 300 (continued from 200, the schedule stretched to 300:
+# docs/results/reproduce_cpu_*/dev_ablations/training_budget); 300 epochs take ~95 min of
+# training alone on the AVX2-only kind (19 s an epoch), plus six 30-episode dev rollouts.
 # Kept: two observation frames, horizon 16, 8 executed actions, DDPM training over 100 steps,
 # DDIM inference with 16 steps, EMA.
 defaults:
@@ -16,6 +20,9 @@ val_dataloader:
   batch_size: 64
 optimizer:
   lr: 3.0e-4
+task:
+  env_runner:
+    n_episodes_per_exemplar: 10   # dev-seed rollouts pick the checkpoint: 30 episodes, not 15
 training:
-  num_epochs: 200
+  num_epochs: 300
   lr_warmup_steps: 300
