@@ -229,7 +229,13 @@ def run_real_cell(args, n: int) -> list[dict]:
                        seed_set=args.seeds, seed=args.seed, n_workers=1, progress=False)
     # no cameras: the expert does not look, and on 2 cores their renders would take the sim's
     # real-time budget; the arm, the jaws and the cell's clock are what is timed
+    from omegaconf import OmegaConf
+
+    from diffusion_policy.common.config import dotlist_overrides
+
     cfg = dict(robot="sim", cameras=[], sim_hardware=dict(cell=cell_overrides(args.cell)))
+    cfg = OmegaConf.to_container(OmegaConf.merge(cfg, dotlist_overrides(
+        args.real_set, "--real-set", "ur10e.max_speed_mps=0.5")))
     out = []
     with RealCell(cfg) as cell:
         dt = cell.control_dt_s
@@ -324,6 +330,10 @@ def main(argv=None) -> int:
                    help="also run the scripted expert on the real stack with simulated hardware "
                         "(real time: ~20 s an episode) on the first N seeds of each exemplar, and "
                         "compare its judge-timed cycles with the sim cell's (needs --n >= N)")
+    p.add_argument("--real-set", action="append", default=[], metavar="KEY=VALUE",
+                   help="--real-cell: a real cell config override, repeatable (dotted keys of "
+                        "config/real_cell.yaml, e.g. ur10e.max_speed_mps=0.5, "
+                        "ur10e.blend_window_s=0.2): what the controller's limits cost")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
     args.exemplars = [e.strip() for e in args.exemplars.split(",") if e.strip()]
@@ -403,7 +413,7 @@ def main(argv=None) -> int:
         "commit": source_commit(), "machine": cpu_summary(), "cell_version": CELL_VERSION,
         "seed_set": args.seeds, "n_per_exemplar": args.n, "max_pick_time_s": args.max_pick_time,
         "cell_overrides": cell_overrides(args.cell), "expert_speed_scale": args.expert_speed,
-        "expert_pace": args.expert_pace,
+        "expert_pace": args.expert_pace, "real_cell_overrides": args.real_set,
         "targets": {"expert": TARGETS, "learned": LEARNED_TARGETS},
         "finished_at": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
         "results": results, "real_cell": real})
