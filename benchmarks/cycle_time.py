@@ -331,9 +331,9 @@ def main(argv=None) -> int:
                         "(real time: ~20 s an episode) on the first N seeds of each exemplar, and "
                         "compare its judge-timed cycles with the sim cell's (needs --n >= N)")
     p.add_argument("--real-set", action="append", default=[], metavar="KEY=VALUE",
-                   help="--real-cell: a real cell config override, repeatable (dotted keys of "
-                        "config/real_cell.yaml, e.g. ur10e.max_speed_mps=0.5, "
-                        "ur10e.blend_window_s=0.2): what the controller's limits cost")
+                   help="--real-cell: a real cell config override, repeatable (dotted keys as "
+                        "in config/real_cell/ur10e_3cam.yaml, e.g. ur10e.max_speed_mps=0.5): "
+                        "what the controller's limits cost")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
     args.exemplars = [e.strip() for e in args.exemplars.split(",") if e.strip()]
