@@ -217,8 +217,10 @@ def run_agent(target: str, args) -> tuple[str, list[dict], float]:
 def run_real_cell(args, n: int) -> list[dict]:
     """The scripted expert on the real stack with simulated hardware, the first ``n`` seeds of
     each exemplar (the seeds the sim cell ran): one record per episode, timed by the judge."""
+    from omegaconf import OmegaConf
     from tqdm import tqdm
 
+    from diffusion_policy.common.config import dotlist_overrides
     from diffusion_policy.control.hybrid import HybridConfig, HybridController
     from diffusion_policy.control.scripted_expert import ScriptedExpert
     from diffusion_policy.env.real.real_cell import RealCell
@@ -229,10 +231,6 @@ def run_real_cell(args, n: int) -> list[dict]:
                        seed_set=args.seeds, seed=args.seed, n_workers=1, progress=False)
     # no cameras: the expert does not look, and on 2 cores their renders would take the sim's
     # real-time budget; the arm, the jaws and the cell's clock are what is timed
-    from omegaconf import OmegaConf
-
-    from diffusion_policy.common.config import dotlist_overrides
-
     cfg = dict(robot="sim", cameras=[], sim_hardware=dict(cell=cell_overrides(args.cell)))
     cfg = OmegaConf.to_container(OmegaConf.merge(cfg, dotlist_overrides(
         args.real_set, "--real-set", "ur10e.max_speed_mps=0.5")))

@@ -33,13 +33,12 @@ SIM_STOP, SIM_RESET, SIM_PULL_CABLE, SIM_PLUG_CABLE, SIM_STALL_CAMERA, SIM_RESUM
     SIM_COLLISION, SIM_INFO, SIM_STOP_PROGRAM = range(9)
 SIM_CMD_SPECS = make_specs({"cmd": np.int64(0), "arg": np.int64(0), "seed": np.int64(-1),
                             "text": np.zeros((), "S64")})
-# The simulator's ground truth of the bird, published with every physics step: privileged state
+# The simulator's ground truth of the bird, published with every control step: privileged state
 # a real cell does not have, for the scripted expert and tests on simulated hardware only.
-SIM_TRUTH_SPECS = make_specs({"oracle_left_leg_pos": np.zeros(3), "oracle_right_leg_pos": np.zeros(3),
-                              "oracle_carcass_pos": np.zeros(3), "oracle_carcass_quat": np.zeros(4),
+SIM_TRUTH_KEYS = {"oracle_left_leg_pos": 3, "oracle_right_leg_pos": 3, "oracle_carcass_pos": 3,
+                  "oracle_carcass_quat": 4}
+SIM_TRUTH_SPECS = make_specs({**{k: np.zeros(n) for k, n in SIM_TRUTH_KEYS.items()},
                               "sim_time_s": 0.0, "timestamp": 0.0})
-SIM_TRUTH_SPECS_KEYS = ("oracle_left_leg_pos", "oracle_right_leg_pos", "oracle_carcass_pos",
-                        "oracle_carcass_quat")
 
 
 @dataclass
@@ -72,7 +71,6 @@ class SimHardwareHandles:
     rehang: dict  # RehangConfig fields of the simulated cell (its shackle)
     workspace_low_m: tuple
     workspace_high_m: tuple
-    truth: object = None  # RingHandle of the ground-truth ring (SIM_TRUTH_SPECS)
 
 
 def _camera_specs(hw) -> tuple:
@@ -127,7 +125,7 @@ class _SimServer:
                         "protective_stopped": int(self.protective_since is not None),
                         "program_running": int(self.program_running)})
         if "oracle_left_leg_pos" in obs:
-            self.truth.put({**{k: obs[k][-1] for k in SIM_TRUTH_SPECS_KEYS},
+            self.truth.put({**{k: obs[k][-1] for k in SIM_TRUTH_KEYS},
                             "sim_time_s": self.cell.now(), "timestamp": t_wall})
         for key, ring in self.cams.items():
             if key not in self.stalled:
@@ -253,7 +251,7 @@ class WithGroundTruth:
         truth = self.sim.ground_truth(float(np.asarray(obs["timestamp"]).reshape(-1)[-1]))
         n = len(np.asarray(obs["robot_eef_pos"]).reshape(-1, 3))
         seen = dict(obs)
-        for k in SIM_TRUTH_SPECS_KEYS:
+        for k in SIM_TRUTH_KEYS:
             seen[k] = np.tile(np.asarray(truth[k], np.float32), (n, 1))
         return self.agent.act(seen)
 
@@ -325,8 +323,7 @@ class SimHardware:
         kind, payload = self._reply("ready", timeout_s)
         self.handles = SimHardwareHandles(
             robot=SimRobotLink(self.targets.handle, self.state.handle),
-            cameras={k: r.handle for k, r in self.cam_rings.items()}, truth=self.truth.handle,
-            **payload)
+            cameras={k: r.handle for k, r in self.cam_rings.items()}, **payload)
         return self
 
     def ground_truth(self, at_s: float | None = None) -> dict:
