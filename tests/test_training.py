@@ -478,6 +478,11 @@ def test_topk_keeps_the_best_k_and_reports_evictions():
     assert not topk.would_keep(0.1) and topk.would_keep(0.4)
     assert topk.add(0.4, "c") == ["a"]
     assert topk.best == {"value": 0.5, "path": "b"}
+    # a tie goes to the newer checkpoint, in the ranking and at the bottom of it
+    assert topk.would_keep(0.4) and topk.add(0.4, "d") == ["c"]
+    assert topk.add(0.5, "e") == ["d"] and topk.best == {"value": 0.5, "path": "e"}
+    low = TopKCheckpoints("val_loss", mode="min", k=1)
+    assert low.add(0.3, "x") == [] and low.add(0.3, "y") == ["x"] and low.best["path"] == "y"
 
 
 def test_topk_of_a_copied_run_folder_ranks_and_evicts_only_its_own_files(tmp_path):

@@ -174,13 +174,16 @@ class TopKCheckpoints:
     def would_keep(self, value: float) -> bool:
         if self.k == 0 or value is None or not math.isfinite(value):
             return False
-        return len(self.entries) < self.k or self._better(value, self.entries[-1]["value"])
+        # a tie with the worst kept one: the newer checkpoint (more training, the same score)
+        return len(self.entries) < self.k or not self._better(self.entries[-1]["value"], value)
 
     def add(self, value: float, path: str) -> list[str]:
-        """Register a saved checkpoint; returns the paths that fell out of the top k."""
+        """Register a saved checkpoint; returns the paths that fell out of the top k. Among equal
+        values the newest ranks first (rollout success over a few episodes ties often: then the
+        checkpoint trained longer is the one to keep and to evaluate)."""
         self.entries = [e for e in self.entries if e["path"] != path]
-        self.entries.append({"value": float(value), "path": str(path)})
-        self.entries.sort(key=lambda e: e["value"], reverse=(self.mode == "max"))
+        self.entries.insert(0, {"value": float(value), "path": str(path)})
+        self.entries.sort(key=lambda e: e["value"], reverse=(self.mode == "max"))  # stable
         evicted = [e["path"] for e in self.entries[self.k:]]
         self.entries = self.entries[:self.k]
         return evicted
