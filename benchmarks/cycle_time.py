@@ -334,6 +334,9 @@ def main(argv=None) -> int:
                         "what the controller's limits cost")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
+    from diffusion_policy.scripts.eval_sim import source_commit
+
+    source_commit()  # the code that runs, read before it runs (kept for the results file)
     args.exemplars = [e.strip() for e in args.exemplars.split(",") if e.strip()]
     if args.n < 1 or not args.exemplars:
         p.error("--n must be at least 1 and --exemplars not empty")
@@ -344,7 +347,6 @@ def main(argv=None) -> int:
     from diffusion_policy.accel.isa import cpu_summary
     from diffusion_policy.common.eval_report import atomic_write_json
     from diffusion_policy.env.sim_protocol import CELL_VERSION
-    from diffusion_policy.scripts.eval_sim import source_commit
 
     out = Path(args.out or Path("data/outputs/cycle_time") / _dt.datetime.now().strftime("%Y-%m-%d_%H%M%S"))
     out.mkdir(parents=True, exist_ok=True)

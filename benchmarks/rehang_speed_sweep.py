@@ -37,6 +37,9 @@ def main(argv=None) -> int:
     p.add_argument("--no-segments", action="store_true", help="skip the segments reference point")
     p.add_argument("--out", required=True, help="folder for sweep.json and sweep.png")
     args = p.parse_args(argv)
+    from diffusion_policy.scripts.eval_sim import source_commit
+
+    source_commit()  # the code that runs, read before it runs (kept for the results file)
     try:
         scales = [float(s) for s in args.scales.split(",") if s]
     except ValueError:
@@ -80,7 +83,6 @@ def main(argv=None) -> int:
     from diffusion_policy.accel.isa import cpu_summary
     from diffusion_policy.common.eval_report import atomic_write_json
     from diffusion_policy.env.sim_protocol import CELL_VERSION
-    from diffusion_policy.scripts.eval_sim import source_commit
 
     atomic_write_json(out / "sweep.json", dict(
         command="python benchmarks/rehang_speed_sweep.py " + " ".join(

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import datetime as _dt
+import functools
 import json
 import os
 import re
@@ -119,8 +120,11 @@ def parse_args(argv=None) -> argparse.Namespace:
     return args
 
 
+@functools.lru_cache(maxsize=1)
 def source_commit() -> str | None:
-    """The git commit of the code that ran (None outside a checkout, e.g. from a wheel)."""
+    """The git commit of the code that ran (None outside a checkout, e.g. from a wheel). Read once
+    per process and kept: a script calls it as it starts, so a commit made while a long run goes
+    on does not relabel that run's results."""
     import subprocess
 
     try:
@@ -139,6 +143,7 @@ def default_output_dir(name: str) -> Path:
 
 def main(argv=None) -> int:
     args = parse_args(argv)
+    source_commit()  # the code that runs, read before it runs
     os.environ.setdefault("MUJOCO_GL", "egl")
     from diffusion_policy.accel import isa
     from diffusion_policy.common import eval_report
