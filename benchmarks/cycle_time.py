@@ -174,7 +174,7 @@ def run_agent(target: str, args) -> tuple[str, list[dict], float]:
     from diffusion_policy.env_runner.specs import WorkerSpec
     from tqdm import tqdm
 
-    cell = cell_overrides(args.cell)
+    cell = args.cell_cfg
     if target != "scripted" and not str(target).startswith("scripted:"):
         from omegaconf import OmegaConf
 
@@ -220,7 +220,6 @@ def run_real_cell(args, n: int) -> list[dict]:
     from omegaconf import OmegaConf
     from tqdm import tqdm
 
-    from diffusion_policy.common.config import dotlist_overrides
     from diffusion_policy.control.hybrid import HybridConfig, HybridController
     from diffusion_policy.control.scripted_expert import ScriptedExpert
     from diffusion_policy.env.real.real_cell import RealCell
@@ -231,15 +230,14 @@ def run_real_cell(args, n: int) -> list[dict]:
                        seed_set=args.seeds, seed=args.seed, n_workers=1, progress=False)
     # no cameras: the expert does not look, and on 2 cores their renders would take the sim's
     # real-time budget; the arm, the jaws and the cell's clock are what is timed
-    cfg = dict(robot="sim", cameras=[], sim_hardware=dict(cell=cell_overrides(args.cell)))
-    cfg = OmegaConf.to_container(OmegaConf.merge(cfg, dotlist_overrides(
-        args.real_set, "--real-set", "ur10e.max_speed_mps=0.5")))
+    cfg = dict(robot="sim", cameras=[], sim_hardware=dict(cell=args.cell_cfg))
+    cfg = OmegaConf.to_container(OmegaConf.merge(cfg, args.real_cfg))
     out = []
     with RealCell(cfg) as cell:
         dt = cell.control_dt_s
         ctrl = HybridController(cell, HybridConfig(max_pick_time_s=args.max_pick_time,
                                                    timing="timed"))
-        slip0 = 0.0
+        slip0 = limited0 = 0  # the sim's slip and the controller's counter run across episodes
         for task in tqdm(runner.tasks(), desc="cycle real cell (sim hardware)", unit="ep",
                          disable=args.no_progress):
             expert = ScriptedExpert(seed=int(task.seed), control_dt_s=dt, **expert_kwargs(args))
@@ -253,8 +251,9 @@ def run_real_cell(args, n: int) -> list[dict]:
                 "released_s": judge_cycle_s(rec, dt),
                 "realtime_slip_s": float(sim["realtime_slip_s"]) - slip0,
                 "faults": rec["info"]["faults"],
-                "n_step_limited": rec["info"].get("n_step_limited")})
+                "n_step_limited": int(rec["info"].get("n_step_limited") or 0) - limited0})
             slip0 = float(sim["realtime_slip_s"])
+            limited0 = int(rec["info"].get("n_step_limited") or 0)
     return out
 
 
@@ -342,6 +341,11 @@ def main(argv=None) -> int:
         p.error("--n must be at least 1 and --exemplars not empty")
     if not 0 <= args.real_cell <= args.n:
         p.error(f"--real-cell {args.real_cell}: use 0..--n ({args.n}); it runs the sim cell's seeds")
+    # parsed once, before anything runs: a malformed pair is one line now, not after the sim runs
+    from diffusion_policy.common.config import dotlist_overrides
+
+    args.cell_cfg = cell_overrides(args.cell)
+    args.real_cfg = dotlist_overrides(args.real_set, "--real-set", "ur10e.max_speed_mps=0.5")
     targets = (["scripted"] if args.expert or args.real_cell or not args.checkpoint else []) + (
         [args.checkpoint] if args.checkpoint else [])
     from diffusion_policy.accel.isa import cpu_summary
@@ -412,7 +416,7 @@ def main(argv=None) -> int:
         "command": "python benchmarks/cycle_time.py " + " ".join(sys.argv[1:] if argv is None else argv),
         "commit": source_commit(), "machine": cpu_summary(), "cell_version": CELL_VERSION,
         "seed_set": args.seeds, "n_per_exemplar": args.n, "max_pick_time_s": args.max_pick_time,
-        "cell_overrides": cell_overrides(args.cell), "expert_speed_scale": args.expert_speed,
+        "cell_overrides": args.cell_cfg, "expert_speed_scale": args.expert_speed,
         "expert_pace": args.expert_pace, "real_cell_overrides": args.real_set,
         "targets": {"expert": TARGETS, "learned": LEARNED_TARGETS},
         "finished_at": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
