@@ -109,7 +109,9 @@ def episode_timing(record: dict, actions: np.ndarray, dt: float, rehang_cfg, nea
            "success": bool(record.get("success")), "failure_reason": record.get("failure_reason"),
            "stable_grasp": bool(record.get("stable_grasp")),
            "pick_s": float(record.get("pick_time_s") or 0.0),
-           "released_s": judge_cycle_s(record, dt)}
+           "released_s": judge_cycle_s(record, dt),
+           # how far above each hock's centre the pads closed (the judge's, at the clamp)
+           "pads_above_hock_m": ((record.get("info") or {}).get("pads_above_hock_m") or {})}
     if out["stable_grasp"] and record.get("grasp_pos") is not None and len(actions):
         out.update(pick_phases(actions, dt, near_m))
         from diffusion_policy.action import RehangTrajectory
@@ -156,7 +158,30 @@ def summarize(timings: list[dict]) -> dict:
         for key in ("joint_speed_frac", "joint_accel_frac"):  # every rehang played, not only wins
             v = [t[key] for t in ts if key in t]
             row[f"max_{key}"] = float(max(v)) if v else None
+        row["by_pads_above_hock"] = by_pads_above_hock(ts)
         out[name] = row
+    return out
+
+
+# bins (mm) of how far above its hock's centre the pads closed on the worse-held leg
+PADS_ABOVE_BINS_MM = (3.0, 6.0)
+
+
+def by_pads_above_hock(timings: list[dict]) -> dict:
+    """Episodes with both legs clamped, split by how far above its hock's centre the pads closed
+    on the worse-held leg (``<=3 mm``, ``3-6 mm``, ``>6 mm``): episodes and successes per bin.
+    A hock clamped above its centre is pulled down out of the pads once the bird hangs."""
+    lo, hi = PADS_ABOVE_BINS_MM
+    names = (f"<={lo:g} mm", f"{lo:g}-{hi:g} mm", f">{hi:g} mm")
+    out = {n: {"n": 0, "success": 0} for n in names}
+    for t in timings:
+        pads = t.get("pads_above_hock_m") or {}
+        if len(pads) < 2:
+            continue
+        worst = 1000.0 * max(pads.values())
+        b = out[names[0] if worst <= lo else names[1] if worst <= hi else names[2]]
+        b["n"] += 1
+        b["success"] += bool(t["success"])
     return out
 
 
@@ -387,6 +412,10 @@ def main(argv=None) -> int:
             print(f"{name}: every rehang's largest joint speed {100 * a['max_joint_speed_frac']:.0f} % "
                   f"and acceleration {100 * a['max_joint_accel_frac']:.0f} % of the UR10e limits "
                   f"-> {'within' if ok else 'EXCEEDED'}")
+    for name, r in results.items():
+        bins = r["summary"]["all"]["by_pads_above_hock"]
+        print(f"{name}: success by how far above its hock's centre the pads closed (worse leg): "
+              + ", ".join(f"{k} {b['success']}/{b['n']}" for k, b in bins.items()))
     for line in verdicts(results):
         print(line)
     if real is not None:

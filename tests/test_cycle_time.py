@@ -52,6 +52,19 @@ def test_summary_counts_failures_in_success_but_times_only_successes():
     assert s["chi_1"]["median_cycle_s"] == pytest.approx(ok["cycle_s"])
 
 
+def test_episodes_are_split_by_how_far_above_the_hock_the_pads_closed_on_the_worse_leg():
+    def ep(success, left_mm, right_mm=None):
+        pads = {"left": left_mm / 1000}
+        if right_mm is not None:
+            pads["right"] = right_mm / 1000
+        return {"exemplar": "chi_1", "success": success, "pads_above_hock_m": pads}
+
+    bins = ct.by_pads_above_hock([ep(True, 2.0, 2.5), ep(True, -5.0, 3.0), ep(False, 2.0, 9.0),
+                                  ep(True, 4.0, 1.0), ep(False, 7.0, 2.0), ep(False, 8.0)])
+    assert bins == {"<=3 mm": {"n": 2, "success": 2}, "3-6 mm": {"n": 1, "success": 1},
+                    ">6 mm": {"n": 2, "success": 0}}  # one leg held: not counted
+
+
 def test_verdicts_hold_each_agent_to_its_own_targets():
     row = {"median_cycle_s": 5.5, "p90_cycle_s": 5.9, "success": 0.96}
     res = {"scripted": {"target": "scripted", "summary": {"chi_1": row, "all": row}},

@@ -108,3 +108,29 @@ def test_default_grasp_offset_leaves_the_expert_unchanged():
         out = c.act(obs)
     # the shifted grasp target lies 20 mm up the leg (towards the body, carcass +x = base +x here)
     assert out[0, 0] == pytest.approx(0.72, abs=0.006) and not math.isnan(out[0, 2])
+
+
+def test_a_hock_clamped_above_its_centre_leaves_the_pads_at_speed_the_lower_hock_rule_holds_it():
+    """The fast opt-in rehang (timed, x0.7) with the flowing expert, on a bird whose hocks lie
+    ~7 mm apart in height (chi_1, dev seed 100013): centred on the higher hock, the pads close
+    ~9 mm above the lower hock's centre, and the hanging bird's weight pulls that hock out of
+    them in the transfer; centred on the lower hock (``grasp_height="lower_hock"``), neither hock
+    is clamped more than the operator's few mm above its centre, and the bird hangs."""
+    fast = make_sim_cell({"exemplar": "chi_1", "cameras": [], "max_step_m": 0.12,
+                          "target_interpolation": "linear",
+                          "rehang": {"profile": "timed", "swing_period_s": 0.9, "speed_scale": 0.7,
+                                     "hook_dwell_s": 0.1}})
+    try:
+        seed, out = DEV + 13, {}
+        for rule in ("higher_hock", "lower_hock"):
+            agent = ScriptedExpert("expert", seed=seed, speed_scale=3.0, pace="flowing",
+                                   grasp_height=rule)
+            r = HybridController(fast).run_episode(agent, seed=seed)
+            out[rule] = (r, fast.info()["pads_above_hock_m"])
+    finally:
+        fast.close()
+    (high, high_pads), (low, low_pads) = out["higher_hock"], out["lower_hock"]
+    assert not high.success and high.failure_reason == "dropped_in_transfer", high.failure_reason
+    assert max(high_pads.values()) > 0.006 and min(high_pads.values()) < 0.004, high_pads
+    assert low.success, low.failure_reason
+    assert max(low_pads.values()) < 0.004 and min(low_pads.values()) < -0.003, low_pads

@@ -98,3 +98,28 @@ def test_a_flowing_valve_waits_for_the_arm_to_arrive():
     obs["robot_eef_pos"] = first.copy()
     agent.act(obs)
     assert agent.jaws.tolist() == [0.0, 1.0] and agent.phase == "shift"
+
+
+def test_the_grasp_height_rule_picks_which_hock_the_pads_centre_on():
+    """Both jaws close at the TCP's height. ``higher_hock`` (cell v2's demos) centres the pads on
+    the higher hock, ``lower_hock`` on the lower one; the operator draw is the same either way."""
+    from diffusion_policy.control.scripted_expert import GRASP_HEIGHTS
+
+    obs = {"robot_eef_pos": np.array([0.7, 0.0, 0.15]),
+           "oracle_right_leg_pos": np.array([0.70, -0.07, 0.021]),  # 8 mm above the left one
+           "oracle_left_leg_pos": np.array([0.70, 0.07, 0.013])}
+    spots = {}
+    for rule in GRASP_HEIGHTS:
+        agent = ScriptedExpert("expert", seed=2, grasp_height=rule)
+        agent.phase = "descend"
+        for _ in range(200):  # the target reaches the first jaw's spot (the TCP stays put)
+            agent.act(obs)
+        spots[rule] = (agent.target[2], agent.p)
+    dz = spots["higher_hock"][1].grasp_dz_m
+    assert spots["higher_hock"][0] == pytest.approx(0.021 + dz, abs=2e-3)
+    assert spots["lower_hock"][0] == pytest.approx(0.013 + dz, abs=2e-3)
+    a, b = spots["higher_hock"][1], spots["lower_hock"][1]
+    assert {k: v for k, v in vars(a).items() if k != "grasp_height"} == {
+        k: v for k, v in vars(b).items() if k != "grasp_height"}
+    with pytest.raises(ValueError, match="grasp_height"):
+        ScriptedExpert(grasp_height="middle")

@@ -110,6 +110,18 @@ def test_thresholds_come_from_score_config():
         ScoreConfig.from_dict({"slip_tolerance": 0.01})
 
 
+def test_the_summary_says_how_far_above_each_hock_the_pads_closed():
+    """``pads_above_hock_m``: each hock's height below its jaw's centre (tool z points down) when
+    both jaws first held it, i.e. how far above the hock's centre the pads closed."""
+    steps = episode()
+    first = next(i for i, s in enumerate(steps) if len(s.clamped) == 2)
+    steps[first].hock_in_jaw = {"left": np.array([0.001, 0.0, 0.009]),
+                                "right": np.array([0.0, 0.0, -0.002])}
+    s = judge(steps, CFG).summary
+    assert s["pads_above_hock_m"] == pytest.approx({"left": 0.009, "right": -0.002})
+    assert judge(episode(clamp={"left": "left"}), CFG).summary["pads_above_hock_m"] == {}
+
+
 def test_timeout_rule():
     assert final_reason(None, stable_grasp=False) == "timeout"
     assert final_reason("missed_leg", stable_grasp=False) == "timeout"

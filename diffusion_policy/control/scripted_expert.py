@@ -64,12 +64,21 @@ class ExpertParams:
     react_while_settling: bool = False
     shift_reaction: bool = True  # a reaction between the right valve and the shift
     second_reaction: bool = True  # a reaction between the shift's arrival and the left valve
+    # grasp height (GRASP_HEIGHTS): both jaws close at one height, the TCP's, and the two hocks
+    # may lie up to ~1 cm apart in height. "higher_hock" (cell v2's demos) centres the pads on the
+    # higher hock, so the lower one is clamped above its centre by the difference: once the bird
+    # hangs, its weight pulls that hock's bulge down out of the pads, and at the timed rehang's
+    # speeds it leaves them. "lower_hock" centres them on the lower one, so the higher hock is
+    # clamped below its centre and its bulge sits on the pads like a stop (docs/grip_physics.md).
+    grasp_height: str = "higher_hock"
 
 
 # procedure fields per pace (everything else in ExpertParams is the same for both)
 PACES = {"operator": {},
          "flowing": dict(react_while_settling=True, vent_steps=0,
                          shift_reaction=False, second_reaction=False)}
+# the TCP's grasp height from the two hocks' heights (before ExpertParams.grasp_dz_m)
+GRASP_HEIGHTS = {"higher_hock": max, "lower_hock": min}
 
 
 # the operator's draw per episode: (low, high) of uniform draws, integers for reaction_steps
@@ -80,28 +89,34 @@ OPERATOR_RANGES = dict(speed_mps=(0.10, 0.18), descend_speed_mps=(0.05, 0.09),
 
 
 def draw_operator(rng: np.random.Generator, speed_scale: float = 1.0,
-                  pace: str = "operator") -> ExpertParams:
+                  pace: str = "operator", grasp_height: str = "higher_hock") -> ExpertParams:
     """One operator from ``OPERATOR_RANGES`` (the draw order is the dataset's: do not reorder);
-    ``speed_scale`` scales both speeds after the draw and ``pace`` sets how the phases join
-    (``PACES``), so the same seed is the same operator."""
+    ``speed_scale`` scales both speeds after the draw, ``pace`` sets how the phases join
+    (``PACES``) and ``grasp_height`` where the jaws close (``GRASP_HEIGHTS``), so the same seed is
+    the same operator."""
     drawn = {}
     for name, (lo, hi) in OPERATOR_RANGES.items():
         drawn[name] = int(rng.integers(lo, hi)) if name == "reaction_steps" else float(
             rng.uniform(lo, hi))
     drawn["speed_mps"] *= speed_scale
     drawn["descend_speed_mps"] *= speed_scale
-    return ExpertParams(**drawn, **PACES[pace])
+    return ExpertParams(**drawn, **PACES[pace], grasp_height=grasp_height)
 
 
 def add_expert_args(parser) -> None:
-    """The command-line flags that choose the expert's speed and pace (``--expert-speed``,
-    ``--expert-pace``), as the demo generator and the cycle-time benchmarks take them."""
+    """The command-line flags that choose the expert's speed, pace and grasp height
+    (``--expert-speed``, ``--expert-pace``, ``--expert-grasp-height``), as the demo generator and
+    the cycle-time benchmarks take them."""
     parser.add_argument("--expert-speed", type=float, default=1.0,
                         help="the scripted expert's speed_scale (its operators' speeds times this)")
     parser.add_argument("--expert-pace", choices=sorted(PACES), default=None,
                         help="how the scripted expert joins its phases (default: its own, "
                              "operator, as in cell v2's demos; flowing: it reacts while the arm "
                              "settles and fires the two valves without waits between them)")
+    parser.add_argument("--expert-grasp-height", choices=sorted(GRASP_HEIGHTS), default=None,
+                        help="where the expert's jaws close (default: its own, higher_hock, as "
+                             "in cell v2's demos; lower_hock: at the lower hock, so neither hock "
+                             "is clamped above its centre)")
 
 
 def expert_kwargs(args) -> dict:
@@ -109,7 +124,11 @@ def expert_kwargs(args) -> dict:
     if not args.expert_speed > 0:
         raise SystemExit(f"error: --expert-speed must be positive, got {args.expert_speed}")
     out = {"speed_scale": float(args.expert_speed)} if args.expert_speed != 1.0 else {}
-    return {**out, **({"pace": args.expert_pace} if args.expert_pace else {})}
+    if args.expert_pace:
+        out["pace"] = args.expert_pace
+    if getattr(args, "expert_grasp_height", None):
+        out["grasp_height"] = args.expert_grasp_height
+    return out
 
 
 @dataclass
@@ -128,14 +147,19 @@ class ScriptedExpert:
     def __init__(self, style: str = "expert", seed: int | None = None, control_dt_s: float = 0.1,
                  jaw_half_spacing_m: float = JAW_HALF_SPACING_M, too_low_m: float = 0.035,
                  naive_height_m: float = 0.03, grasp_offset_m=(0.0, 0.0, 0.0),
-                 speed_scale: float = 1.0, pace: str = "operator"):
+                 speed_scale: float = 1.0, pace: str = "operator",
+                 grasp_height: str = "higher_hock"):
         if style not in STYLES:
             raise ValueError(f"unknown scripted expert style {style!r}; use one of {', '.join(STYLES)}")
         if not speed_scale > 0:
             raise ValueError(f"scripted expert speed_scale={speed_scale}: must be positive")
         if pace not in PACES:
             raise ValueError(f"scripted expert pace={pace!r}: use one of {', '.join(PACES)}")
+        if grasp_height not in GRASP_HEIGHTS:
+            raise ValueError(f"scripted expert grasp_height={grasp_height!r}: use one of "
+                             f"{', '.join(GRASP_HEIGHTS)}")
         self.pace = pace
+        self.grasp_height = grasp_height
         self.style = style
         self.seed = seed
         self.dt = float(control_dt_s)
@@ -151,7 +175,7 @@ class ScriptedExpert:
         # a fresh operator mood per episode, reproducible from (seed, episode count)
         self.rng = np.random.default_rng(None if self.seed is None else [self.seed, self._episode])
         self._episode += 1
-        self.p = draw_operator(self.rng, self.speed_scale, self.pace)
+        self.p = draw_operator(self.rng, self.speed_scale, self.pace, self.grasp_height)
         self.phase = "approach"
         self.target = None
         self.jaws = np.zeros(2)
@@ -191,7 +215,7 @@ class ScriptedExpert:
             self.first_view = (left.copy(), right.copy())
         if self.style == "naive":  # the first view only, both jaws together, fixed height
             left, right = self.first_view
-        grasp_z = max(left[2], right[2]) + self.p.grasp_dz_m
+        grasp_z = GRASP_HEIGHTS[self.p.grasp_height](left[2], right[2]) + self.p.grasp_dz_m
         if self.style == "too_low":  # along the legs, towards the body (legs point along -x)
             heading = self._heading(obs)
             left = left + self.too_low_m * heading

@@ -99,6 +99,7 @@ def judge(steps: Sequence[StepFeatures], cfg: ScoreConfig | None = None) -> Verd
     slipped = lost = False
     refs: dict[str, np.ndarray] = {}
     offsets: dict[str, float] = {}
+    pads_above: dict[str, float] = {}
     collision = unstable = None
     last = None
     for s in steps:
@@ -113,6 +114,9 @@ def judge(steps: Sequence[StepFeatures], cfg: ScoreConfig | None = None) -> Verd
         max_clamped = max(max_clamped, n)
         if n == 2 and clamp_time is None:
             clamp_time = s.t
+            # the tool's z points down: a hock below its jaw's centre is clamped above its own
+            pads_above = {leg: float(np.asarray(rel, dtype=np.float64)[2])
+                          for leg, rel in s.hock_in_jaw.items()}
         lifted, released = lift_time is not None, release_time is not None
         if not lifted:  # slip: hock displacement in its jaw since it was clamped, up to the lift
             for leg in list(refs):
@@ -163,7 +167,8 @@ def judge(steps: Sequence[StepFeatures], cfg: ScoreConfig | None = None) -> Verd
     summary = dict(
         max_legs_clamped=max_clamped, clamp_time_s=clamp_time, legs_clamped_at_liftoff=list(liftoff or []),
         max_lift_m=max_lift, lift_time_s=lift_time, slip_m=slip, max_tool_tilt_deg=tilt,
-        grasp_offset_m=offsets, released=release_time is not None, release_time_s=release_time,
+        grasp_offset_m=offsets, pads_above_hock_m=pads_above,
+        released=release_time is not None, release_time_s=release_time,
         lost_time_s=lost_time, hung=hung, collision=None if collision is None else collision[1],
         collision_time_s=None if collision is None else collision[0], unstable_detail=unstable or "")
     return Verdict(success=reason is None, reason=reason, summary=summary)
