@@ -446,7 +446,8 @@ def main(argv=None) -> int:
         "commit": source_commit(), "machine": cpu_summary(), "cell_version": CELL_VERSION,
         "seed_set": args.seeds, "n_per_exemplar": args.n, "max_pick_time_s": args.max_pick_time,
         "cell_overrides": args.cell_cfg, "expert_speed_scale": args.expert_speed,
-        "expert_pace": args.expert_pace, "real_cell_overrides": args.real_set,
+        "expert_pace": args.expert_pace, "expert_grasp_height": args.expert_grasp_height,
+        "real_cell_overrides": args.real_set,
         "targets": {"expert": TARGETS, "learned": LEARNED_TARGETS},
         "finished_at": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
         "results": results, "real_cell": real})

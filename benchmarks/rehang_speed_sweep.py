@@ -58,7 +58,8 @@ def main(argv=None) -> int:
         ns = argparse.Namespace(exemplars=args.exemplars.split(","), n=args.n, seeds=args.seeds,
                                 seed=None, workers=args.workers, max_pick_time=15.0, near_m=0.03,
                                 no_progress=False, cell=cell + list(args.cell),
-                                expert_speed=args.expert_speed, expert_pace=args.expert_pace)
+                                expert_speed=args.expert_speed, expert_pace=args.expert_pace,
+                                expert_grasp_height=args.expert_grasp_height)
         _, timings, wall = ct.run_agent("scripted", ns)
         s = ct.summarize(timings)["all"]
         fails: dict[str, int] = {}
@@ -68,7 +69,8 @@ def main(argv=None) -> int:
         row = dict(label=label, speed_scale=scale, cell=cell, success=s["success"], n=s["n"],
                    median_rehang_s=s["median_rehang_s"], median_cycle_s=s["median_cycle_s"],
                    p90_cycle_s=s["p90_cycle_s"], max_joint_speed_frac=s["max_joint_speed_frac"],
-                   max_joint_accel_frac=s["max_joint_accel_frac"], failures=fails, wall_s=wall)
+                   max_joint_accel_frac=s["max_joint_accel_frac"], failures=fails,
+                   by_pads_above_hock=s["by_pads_above_hock"], wall_s=wall)
         rows.append(row)
         print(f"{label:12s} success {100 * row['success']:5.1f} % (n={row['n']})  rehang "
               f"{_f(row['median_rehang_s'])} s  cycle {_f(row['median_cycle_s'])} s  joints "
@@ -89,7 +91,7 @@ def main(argv=None) -> int:
             sys.argv[1:] if argv is None else argv),
         commit=source_commit(), machine=cpu_summary(), cell_version=CELL_VERSION,
         seed_set=args.seeds, n_per_exemplar=args.n, expert_speed_scale=args.expert_speed,
-        expert_pace=args.expert_pace, points=rows,
+        expert_pace=args.expert_pace, expert_grasp_height=args.expert_grasp_height, points=rows,
         fastest_at_95=None if best is None else best["label"]))
     _plot(rows, out / "sweep.png")
     print(f"wrote {out / 'sweep.json'} and {out / 'sweep.png'}")

@@ -98,3 +98,32 @@ def test_the_judge_times_a_cycle_on_either_cell_clock_and_the_comparison_pairs_s
     c = ct.compare_real(sims, [ep("chi_1", 1, True, 10.5), ep("chi_1", 2, True, 11.2)])
     assert not c["within"]  # one episode 12 % slower fails it, though the median is within
     assert not ct.compare_real(sims, [ep("chi_1", 1, False, None)])["within"]
+
+
+def test_the_speed_sweep_hands_every_expert_flag_to_the_picks(monkeypatch, tmp_path):
+    """rehang_speed_sweep.py builds cycle_time's arguments itself: each --expert-* flag must reach
+    the expert (a flag dropped there would sweep v2's expert and record the flag as used)."""
+    import sys as _sys
+
+    _sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    monkeypatch.setitem(_sys.modules, "cycle_time", ct)
+    spec = importlib.util.spec_from_file_location(
+        "rehang_speed_sweep", Path(__file__).resolve().parents[1] / "benchmarks" / "rehang_speed_sweep.py")
+    sweep = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(sweep)
+    seen = []
+
+    def fake_run_agent(target, ns):
+        seen.append(ct.expert_kwargs(ns))
+        t = {"exemplar": "chi_1", "seed": 1, "success": True, "pads_above_hock_m": {}}
+        return "scripted", [t], 0.0
+
+    monkeypatch.setattr(ct, "run_agent", fake_run_agent)
+    monkeypatch.setattr(sweep, "_plot", lambda rows, path: None)
+    flags = ["--expert-speed", "3", "--expert-pace", "flowing", "--expert-grasp-height", "lower_hock"]
+    assert sweep.main(["--scales", "0.5", "--n", "1", "--no-segments", "--out", str(tmp_path)] + flags) == 0
+    assert seen == [{"speed_scale": 3.0, "pace": "flowing", "grasp_height": "lower_hock"}]
+    import json
+
+    rec = json.loads((tmp_path / "sweep.json").read_text())
+    assert rec["expert_grasp_height"] == "lower_hock" and rec["expert_pace"] == "flowing"
