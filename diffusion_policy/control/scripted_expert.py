@@ -126,7 +126,7 @@ def expert_kwargs(args) -> dict:
     out = {"speed_scale": float(args.expert_speed)} if args.expert_speed != 1.0 else {}
     if args.expert_pace:
         out["pace"] = args.expert_pace
-    if getattr(args, "expert_grasp_height", None):
+    if args.expert_grasp_height:
         out["grasp_height"] = args.expert_grasp_height
     return out
 
