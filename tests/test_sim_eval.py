@@ -428,6 +428,9 @@ def test_eval_sim_scripted_real_cell_writes_report(tmp_path):
     # the scripted expert picks and hangs both birds of these seeds (first dev seed of each)
     assert [(e["exemplar"], e["seed"], e["success"], e["failure_reason"])
             for e in res["episodes"]] == [("chi_1", 100000, True, None), ("chi_3", 100000, True, None)]
+    # where the pads closed on the worse-held hock: the operator's 1.5-4 mm above its centre
+    # (these birds' hocks lie level), or less where the other hock lay higher
+    assert all(-15.0 < e["pads_above_hock_mm"] <= 4.5 for e in res["episodes"]), res["episodes"]
     total = [s for s in res["summary"] if s["exemplar"] == "Total"][0]
     assert (total["successful"], total["failed"], total["total"]) == (2, 0, 2)
     assert total["success_rate"] == 1.0 and "no failed episodes" in proc.stdout
