@@ -60,6 +60,7 @@ def main(argv=None) -> int:
                                 no_progress=False, cell=cell + list(args.cell),
                                 expert_speed=args.expert_speed, expert_pace=args.expert_pace,
                                 expert_grasp_height=args.expert_grasp_height)
+        ns.cell_cfg = ct.cell_overrides(ns.cell)  # as cycle_time's main parses --cell
         _, timings, wall = ct.run_agent("scripted", ns)
         s = ct.summarize(timings)["all"]
         fails: dict[str, int] = {}

@@ -115,6 +115,9 @@ def test_the_speed_sweep_hands_every_expert_flag_to_the_picks(monkeypatch, tmp_p
 
     def fake_run_agent(target, ns):
         seen.append(ct.expert_kwargs(ns))
+        # the parsed cell overrides run_agent reads (the sweep once passed only the raw --cell)
+        assert ns.cell_cfg["rehang"] == {"profile": "timed", "swing_period_s": 0.9, "speed_scale": 0.5}
+        assert ns.cell_cfg["max_step_m"] == 0.12
         t = {"exemplar": "chi_1", "seed": 1, "success": True, "pads_above_hock_m": {}}
         return "scripted", [t], 0.0
 
