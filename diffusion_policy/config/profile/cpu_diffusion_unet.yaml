@@ -6,8 +6,9 @@
 #   batch 32 -> 64 and lr 1e-4 -> 3e-4 (fewer, larger steps: 300 epochs instead of thousands).
 # Epochs: on 90 dev episodes the same run scored 83.3 % after 150 epochs, 87.8 % after 200 and
 # 91.1 % after 300 (continued from 200, the schedule stretched to 300:
-# docs/results/reproduce_cpu_*/dev_ablations/training_budget); 300 epochs take ~95 min of
-# training alone on the AVX2-only kind (19 s an epoch), plus six 30-episode dev rollouts.
+# docs/results/reproduce_cpu_*/dev_ablations/training_budget). This profile's own run, 300 epochs
+# and six 30-episode dev rollouts, took 95.3 min alone on the AVX2-only kind and reached 92.0 % /
+# 84 % on the test seeds (docs/results/reproduce_cpu_*/README.md).
 # Kept: two observation frames, horizon 16, 8 executed actions, DDPM training over 100 steps,
 # DDIM inference with 16 steps, EMA.
 defaults:
