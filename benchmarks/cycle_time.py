@@ -174,11 +174,12 @@ def by_pads_above_hock(timings: list[dict]) -> dict:
     lo, hi = PADS_ABOVE_BINS_MM
     names = (f"<={lo:g} mm", f"{lo:g}-{hi:g} mm", f">{hi:g} mm")
     out = {n: {"n": 0, "success": 0} for n in names}
+    from diffusion_policy.env.sim.judge import worse_pads_above_hock_mm
+
     for t in timings:
-        pads = t.get("pads_above_hock_m") or {}
-        if len(pads) < 2:
+        worst = worse_pads_above_hock_mm(t.get("pads_above_hock_m"))
+        if worst is None:
             continue
-        worst = 1000.0 * max(pads.values())
         b = out[names[0] if worst <= lo else names[1] if worst <= hi else names[2]]
         b["n"] += 1
         b["success"] += bool(t["success"])

@@ -71,7 +71,9 @@ def episode_row(record: Mapping[str, Any], method: str) -> dict:
     """The flat per-episode row of the report (Table I fields first). With both legs clamped, the
     simulated cell's ``pads_above_hock_mm``: how far above its hock's centre the pads closed on
     the worse-held leg (docs/grip_physics.md)."""
-    pads = ((record.get("info") or {}).get("pads_above_hock_m") or {})
+    from diffusion_policy.env.sim.judge import worse_pads_above_hock_mm
+
+    worse = worse_pads_above_hock_mm((record.get("info") or {}).get("pads_above_hock_m"))
     return dict(
         method=method, exemplar=record["exemplar"], episode=int(record["index"]),
         seed=int(record["seed"]), success=bool(record.get("success")),
@@ -81,7 +83,7 @@ def episode_row(record: Mapping[str, Any], method: str) -> dict:
         n_pick_steps=int(record.get("n_pick_steps", 0) or 0),
         wall_time_s=float(record.get("wall_time_s", float("nan"))),
         **({"video": str(record["video"])} if record.get("video") else {}),
-        **({"pads_above_hock_mm": round(1000.0 * max(pads.values()), 1)} if len(pads) >= 2 else {}),
+        **({"pads_above_hock_mm": round(worse, 1)} if worse is not None else {}),
     )
 
 

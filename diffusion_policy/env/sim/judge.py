@@ -90,6 +90,13 @@ class Verdict:
     summary: dict  # the derived episode facts (JSON-able): max_legs_clamped, max_lift_m, slip_m, ...
 
 
+def worse_pads_above_hock_mm(pads_above_hock_m: dict | None) -> float | None:
+    """The summary's ``pads_above_hock_m`` reduced to its worse-held leg, in mm (None unless both
+    legs were clamped): how far above its hock's centre the pads closed on that leg."""
+    pads = pads_above_hock_m or {}
+    return 1000.0 * max(pads.values()) if len(pads) >= 2 else None
+
+
 def judge(steps: Sequence[StepFeatures], cfg: ScoreConfig | None = None) -> Verdict:
     """The episode's verdict from its per-step features (pure: same input, same output)."""
     cfg = cfg or ScoreConfig()
