@@ -54,8 +54,60 @@ def cpu_flags() -> frozenset[str]:
     return frozenset()
 
 
+def parse_cpu_id(cpuinfo: str) -> tuple[str, int | None, int | None]:
+    """(vendor, family, model) of the first processor in a /proc/cpuinfo text (None: missing)."""
+    vendor, family, model = "", None, None
+    for line in cpuinfo.splitlines():
+        key, _, value = line.partition(":")
+        key, value = key.strip(), value.strip()
+        if not key and (vendor or family is not None):
+            break  # the blank line that ends the first processor's block
+        if key == "vendor_id":
+            vendor = value
+        elif key == "cpu family" and value.isdigit():
+            family = int(value)
+        elif key == "model" and value.isdigit():
+            model = int(value)
+    return vendor, family, model
+
+
+@functools.lru_cache(maxsize=None)
+def cpu_id() -> tuple[str, int | None, int | None]:
+    """(vendor, family, model) of this CPU. A hypervisor often shortens the model name to
+    "AMD EPYC", while the family and model still tell the generations apart, and CPUs sold under
+    that one name train the image policy at rates 3-4x apart."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            return parse_cpu_id(f.read())
+    except OSError:
+        return "", None, None
+
+
+def amd_generation(family: int | None, model: int | None) -> str:
+    """AMD's core generation from its CPUID family and model ("" where not known)."""
+    if family is None or model is None:
+        return ""
+    if family == 0x17:
+        return "Zen 2" if model >= 0x30 else "Zen 1"
+    if family == 0x19:
+        return "Zen 4" if 0x10 <= model <= 0x1F or 0x60 <= model <= 0xAF else "Zen 3"
+    if family == 0x1A:
+        return "Zen 5"
+    return ""
+
+
+def cpu_generation() -> str:
+    """e.g. ``family 23 model 1, Zen 1`` (Intel: family and model only; "" where unknown)."""
+    vendor, family, model = cpu_id()
+    if family is None or model is None:
+        return ""
+    gen = amd_generation(family, model) if vendor == "AuthenticAMD" else ""
+    return f"family {family} model {model}" + (f", {gen}" if gen else "")
+
+
 def cpu_summary() -> str:
-    """e.g. ``AMD EPYC (AVX2; no AVX-512, no AMX)``: the CPU line every benchmark prints."""
+    """e.g. ``AMD EPYC (family 23 model 1, Zen 1; AVX2; no AVX-512, no AMX; torch kernels: AVX2)``:
+    the CPU line every benchmark prints and every results file records."""
     flags = cpu_flags()
     have = [name for name, flag in (("AVX2", "avx2"), ("AVX-512", "avx512f"), ("AMX", "amx_tile"),
                                     ("AVX512-FP16", "avx512_fp16"), ("AVX-NE-CONVERT", "avx_ne_convert"))
@@ -64,7 +116,9 @@ def cpu_summary() -> str:
     parts = ", ".join(have) or "no AVX2"
     if lacks:
         parts += "; no " + ", no ".join(lacks)
-    return f"{cpu_model()} ({parts}; torch kernels: {torch.backends.cpu.get_cpu_capability()})"
+    gen = cpu_generation()
+    return (f"{cpu_model()} ({gen + '; ' if gen else ''}{parts}; "
+            f"torch kernels: {torch.backends.cpu.get_cpu_capability()})")
 
 
 @functools.lru_cache(maxsize=None)
