@@ -776,3 +776,23 @@ def test_generate_sim_demos_records_cell_overrides_and_expert_flags_and_keeps_on
     assert cell == {"image_hw": [96, 96], "rehang": {"hook_dwell_s": 0.3},
                     "target_interpolation": "linear"}
     assert ws.printed and "recorded in the store" in ws.printed[0]
+
+
+def test_git_commit_marks_a_run_from_uncommitted_code(tmp_path):
+    from diffusion_policy.scripts.eval_sim import git_commit
+
+    assert git_commit(tmp_path) is None  # not a checkout (e.g. an installed wheel)
+    env = {**os.environ, "GIT_AUTHOR_NAME": "t", "GIT_AUTHOR_EMAIL": "t@t",
+           "GIT_COMMITTER_NAME": "t", "GIT_COMMITTER_EMAIL": "t@t"}
+    git = lambda *a: subprocess.run(["git", *a], cwd=tmp_path, env=env, check=True,  # noqa: E731
+                                    capture_output=True)
+    git("init", "-q")
+    (tmp_path / "policy.py").write_text("x = 1\n")
+    git("add", "policy.py")
+    git("commit", "-q", "-m", "one")
+    head = git("rev-parse", "HEAD").stdout.decode().strip()
+    assert git_commit(tmp_path) == head
+    (tmp_path / "outputs.json").write_text("{}")  # untracked run outputs do not count
+    assert git_commit(tmp_path) == head
+    (tmp_path / "policy.py").write_text("x = 2\n")
+    assert git_commit(tmp_path) == head + "-dirty"

@@ -120,19 +120,32 @@ def parse_args(argv=None) -> argparse.Namespace:
     return args
 
 
-@functools.lru_cache(maxsize=1)
-def source_commit() -> str | None:
-    """The git commit of the code that ran (None outside a checkout, e.g. from a wheel). Read once
-    per process and kept: a script calls it as it starts, so a commit made while a long run goes
-    on does not relabel that run's results."""
+def git_commit(where: Path) -> str | None:
+    """The commit checked out at ``where`` (None outside a checkout), with ``-dirty`` appended
+    when tracked files differ from it, as ``git describe --dirty`` marks it (untracked files,
+    such as data/ and run outputs, do not count)."""
     import subprocess
 
     try:
-        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=Path(__file__).resolve().parent,
+        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=where,
                              capture_output=True, text=True, timeout=10)
+        if out.returncode != 0 or not out.stdout.strip():
+            return None
+        status = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"],
+                                cwd=where, capture_output=True, text=True, timeout=30)
     except (OSError, subprocess.SubprocessError):
         return None
-    return out.stdout.strip() or None if out.returncode == 0 else None
+    dirty = status.returncode == 0 and bool(status.stdout.strip())
+    return out.stdout.strip() + ("-dirty" if dirty else "")
+
+
+@functools.lru_cache(maxsize=1)
+def source_commit() -> str | None:
+    """The git commit of the code that runs (:func:`git_commit` of this package's checkout; None
+    from a wheel), ``-dirty`` when it was run from uncommitted changes. Read once per process and
+    kept: a script calls it as it starts, so a commit made while a long run goes on does not
+    relabel that run's results."""
+    return git_commit(Path(__file__).resolve().parent)
 
 
 def default_output_dir(name: str) -> Path:
