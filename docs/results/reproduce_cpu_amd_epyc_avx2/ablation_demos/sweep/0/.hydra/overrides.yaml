@@ -1,0 +1,5 @@
+- method=diffusion_unet_image
+- task.dataset.max_train_episodes=10
+- training.seed=0
+- +profile=cpu_diffusion_unet
+- task.dataset_path=data/reproduce_cpu/demos_image64.zarr
