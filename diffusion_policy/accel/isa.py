@@ -74,8 +74,9 @@ def parse_cpu_id(cpuinfo: str) -> tuple[str, int | None, int | None]:
 @functools.lru_cache(maxsize=None)
 def cpu_id() -> tuple[str, int | None, int | None]:
     """(vendor, family, model) of this CPU. A hypervisor often shortens the model name to
-    "AMD EPYC", while the family and model still tell the generations apart, and CPUs sold under
-    that one name train the image policy at rates 3-4x apart."""
+    "AMD EPYC", while the family and model still tell the generations apart, and CPUs shown under
+    that one name trained the image policy's CPU profile 3.0x apart (a Zen 1 against a later one:
+    docs/results/bench_policy_amd_epyc_zen1_avx2)."""
     try:
         with open("/proc/cpuinfo") as f:
             return parse_cpu_id(f.read())
