@@ -40,6 +40,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import numpy as np
 
 from diffusion_policy.control.scripted_expert import add_expert_args, expert_kwargs  # noqa: E402
+from diffusion_policy.env.sim.presets import add_preset_arg, apply_preset  # noqa: E402
 
 PICK_PHASES = ("approach", "descent", "close")
 REHANG_PHASES = ("lift", "transfer", "hook")
@@ -349,6 +350,7 @@ def main(argv=None) -> int:
     p.add_argument("--cell", action="append", default=[], metavar="KEY=VALUE",
                    help="sim cell config override, repeatable (e.g. rehang.profile=timed, "
                         "rehang.swing_period_s=0.9, max_step_m=0.1)")
+    add_preset_arg(p)
     p.add_argument("--real-cell", type=int, default=0, metavar="N",
                    help="also run the scripted expert on the real stack with simulated hardware "
                         "(real time: ~20 s an episode) on the first N seeds of each exemplar, and "
@@ -370,6 +372,7 @@ def main(argv=None) -> int:
     # parsed once, before anything runs: a malformed pair is one line now, not after the sim runs
     from diffusion_policy.common.config import dotlist_overrides
 
+    args.preset_file = (apply_preset(args) or {}).get("path")  # before the flags are read
     args.cell_cfg = cell_overrides(args.cell)
     args.real_cfg = dotlist_overrides(args.real_set, "--real-set", "ur10e.max_speed_mps=0.5")
     targets = (["scripted"] if args.expert or args.real_cell or not args.checkpoint else []) + (
@@ -446,8 +449,10 @@ def main(argv=None) -> int:
         "command": "python benchmarks/cycle_time.py " + " ".join(sys.argv[1:] if argv is None else argv),
         "commit": source_commit(), "machine": cpu_summary(), "cell_version": CELL_VERSION,
         "seed_set": args.seeds, "n_per_exemplar": args.n, "max_pick_time_s": args.max_pick_time,
-        "cell_overrides": args.cell_cfg, "expert_speed_scale": args.expert_speed,
+        "preset": args.preset, "cell_overrides": args.cell_cfg,
+        "expert_speed_scale": 1.0 if args.expert_speed is None else args.expert_speed,
         "expert_pace": args.expert_pace, "expert_grasp_height": args.expert_grasp_height,
+        "expert_touchdown_speed_mps": args.expert_touchdown_speed,
         "real_cell_overrides": args.real_set,
         "targets": {"expert": TARGETS, "learned": LEARNED_TARGETS},
         "finished_at": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),

@@ -20,6 +20,8 @@ import numpy as np  # noqa: E402
 
 import cycle_time as ct  # noqa: E402
 
+from diffusion_policy.env.sim.presets import cell_items  # noqa: E402
+
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python benchmarks/rehang_speed_sweep.py",
@@ -29,14 +31,23 @@ def main(argv=None) -> int:
     p.add_argument("--exemplars", default="chi_1,chi_2,chi_3")
     p.add_argument("--seeds", default="dev", choices=["dev", "test"])
     p.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
-    p.add_argument("--swing-period", type=float, default=0.9,
-                   help="rehang.swing_period_s (0: unshaped); the simulated birds swing at ~0.9 s")
+    p.add_argument("--swing-period", type=float, default=None,
+                   help="rehang.swing_period_s (0: unshaped; default: the --preset's, else 0.9); "
+                        "the simulated birds swing at ~0.9 s")
     p.add_argument("--cell", action="append", default=[], metavar="KEY=VALUE",
                    help="more sim cell overrides (as cycle_time.py --cell)")
     ct.add_expert_args(p)  # the picks' expert, as cycle_time.py takes it
+    ct.add_preset_arg(p)
     p.add_argument("--no-segments", action="store_true", help="skip the segments reference point")
     p.add_argument("--out", required=True, help="folder for sweep.json and sweep.png")
     args = p.parse_args(argv)
+    user_cell = list(args.cell)
+    preset = ct.apply_preset(args)  # fills the --expert-* flags not given
+    # every point: the preset's cell, then the point's own settings, then the --cell flags
+    base = cell_items(preset)
+    if args.swing_period is None:
+        args.swing_period = ((preset or {}).get("cell", {}).get("rehang", {}).get(
+            "swing_period_s", 0.9) if preset else 0.9)
     from diffusion_policy.scripts.eval_sim import source_commit
 
     source_commit()  # the code that runs, read before it runs (kept for the results file)
@@ -53,13 +64,14 @@ def main(argv=None) -> int:
     fast = ["rehang.profile=timed", f"rehang.swing_period_s={args.swing_period or 'null'}",
             "max_step_m=0.12"]
     points += [(f"timed x{s:g}", s, fast + [f"rehang.speed_scale={s}"]) for s in scales]
+    points = [(label, scale, base + cell) for label, scale, cell in points]
     rows = []
     for label, scale, cell in points:
         ns = argparse.Namespace(exemplars=args.exemplars.split(","), n=args.n, seeds=args.seeds,
                                 seed=None, workers=args.workers, max_pick_time=15.0, near_m=0.03,
-                                no_progress=False, cell=cell + list(args.cell),
-                                expert_speed=args.expert_speed, expert_pace=args.expert_pace,
-                                expert_grasp_height=args.expert_grasp_height)
+                                no_progress=False, cell=cell + user_cell,
+                                # every --expert-* flag, as cycle_time's main would pass it
+                                **{k: v for k, v in vars(args).items() if k.startswith("expert_")})
         ns.cell_cfg = ct.cell_overrides(ns.cell)  # as cycle_time's main parses --cell
         _, timings, wall = ct.run_agent("scripted", ns)
         s = ct.summarize(timings)["all"]
@@ -78,7 +90,8 @@ def main(argv=None) -> int:
               f"{100 * (row['max_joint_speed_frac'] or 0):.0f} % speed / "
               f"{100 * (row['max_joint_accel_frac'] or 0):.0f} % accel  failures {fails}",
               flush=True)
-    ok = [r for r in rows if r["speed_scale"] is not None and r["success"] >= 0.95]
+    ok = [r for r in rows if r["speed_scale"] is not None and r["success"] >= 0.95
+          and r["median_cycle_s"] is not None]
     best = min(ok, key=lambda r: r["median_cycle_s"]) if ok else None
     print("fastest timed point at >= 95 %: " + (f"{best['label']} (rehang "
           f"{_f(best['median_rehang_s'])} s, cycle {_f(best['median_cycle_s'])} s)" if best
@@ -91,8 +104,10 @@ def main(argv=None) -> int:
         command="python benchmarks/rehang_speed_sweep.py " + " ".join(
             sys.argv[1:] if argv is None else argv),
         commit=source_commit(), machine=cpu_summary(), cell_version=CELL_VERSION,
-        seed_set=args.seeds, n_per_exemplar=args.n, expert_speed_scale=args.expert_speed,
-        expert_pace=args.expert_pace, expert_grasp_height=args.expert_grasp_height, points=rows,
+        seed_set=args.seeds, n_per_exemplar=args.n, preset=args.preset,
+        expert_speed_scale=1.0 if args.expert_speed is None else args.expert_speed,
+        expert_pace=args.expert_pace, expert_grasp_height=args.expert_grasp_height,
+        expert_touchdown_speed_mps=args.expert_touchdown_speed, points=rows,
         fastest_at_95=None if best is None else best["label"]))
     _plot(rows, out / "sweep.png")
     print(f"wrote {out / 'sweep.json'} and {out / 'sweep.png'}")

@@ -222,7 +222,8 @@ class RehangConfig:
     acceleration limits and the TCP's (``tcp_speed_mps``, ``tcp_accel_mps2``,
     ``joint_accel_rad_s2``, all times ``speed_scale``; checked in joint space,
     ``control/trajectory.py``) and shaped against the carcass's swing (``swing_period_s``: a
-    zero-vibration shaper, so the bird stops in front of the slots at rest); the legs then slide
+    zero-vibration shaper, so the bird stops in front of the slots at rest; each move planned at
+    ``plan_margin`` of the limits and then checked at the full ones); the legs then slide
     into the slots at ``entry_speed_mps`` and are set down, and the dwells and the withdraw follow
     as in ``segments``.
     """
@@ -249,6 +250,9 @@ class RehangConfig:
     speed_scale: float = 1.0  # timed: (0, 1], every speed (accelerations by its square)
     swing_period_s: float | None = None  # timed: the hanging carcass's swing period; None: unshaped
     smooth_s: float | None = None  # timed: accelerations ramp over this (jerk-limited); None: bang-bang
+    # timed: each move is planned at this fraction of the limits, then checked in joint space at
+    # the full limits (and re-planned slower if a sample between the planner's grid points exceeds)
+    plan_margin: float = 0.9
 
     def __post_init__(self):
         if self.profile not in ("segments", "timed"):
@@ -268,6 +272,9 @@ class RehangConfig:
         for name in ("max_speed_mps", "lift_speed_mps", "max_accel_mps2"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"rehang.{name} must be positive, got {getattr(self, name)}")
+        if not 0 < self.plan_margin <= 1:
+            raise ValueError(f"rehang plan_margin={self.plan_margin}: use (0, 1], the fraction of the "
+                             "limits a move is planned at")
         if self.smooth_s is not None and self.smooth_s < 0:
             raise ValueError(f"rehang.smooth_s must be >= 0 (or null), got {self.smooth_s}")
         for name in ("hook_dwell_s", "release_dwell_s"):
@@ -353,11 +360,12 @@ class RehangTrajectory:
                             lim.joint_speed_rad_s, lim.joint_accel_rad_s2)
         # grasp -> lift -> retreat -> transfer in one move (lift and retreat are on one vertical
         # line: the blend is at the transfer corner), shaped to stop swing-free before the slots
+        m = cfg.plan_margin
         main = plan_move(np.concatenate([self.grasp_pos[None], w[:3]]), lim, [0.0, cfg.blend_m],
-                         cfg.swing_period_s, smooth_s=cfg.smooth_s)
-        entry = plan_move(w[2:4], slow, q_seed=main.q_end)
-        hook = plan_move(w[3:5], slow, q_seed=entry.q_end)
-        withdraw = plan_move(w[5:7], lim, q_seed=hook.q_end)
+                         cfg.swing_period_s, smooth_s=cfg.smooth_s, margin=m)
+        entry = plan_move(w[2:4], slow, q_seed=main.q_end, margin=m)
+        hook = plan_move(w[3:5], slow, q_seed=entry.q_end, margin=m)
+        withdraw = plan_move(w[5:7], lim, q_seed=hook.q_end, margin=m)
         dt = 0.01
         parts_t, parts_p, parts_j = [], [], []
         t0 = 0.0

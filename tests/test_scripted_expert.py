@@ -123,3 +123,47 @@ def test_the_grasp_height_rule_picks_which_hock_the_pads_centre_on():
         k: v for k, v in vars(b).items() if k != "grasp_height"}
     with pytest.raises(ValueError, match="grasp_height"):
         ScriptedExpert(grasp_height="middle")
+
+
+def _descent_targets(agent, obs, steps=200):
+    agent.act(obs)  # first view
+    agent.phase = "descend"
+    agent.p.pause_prob, agent.p.jitter_m = 0.0, 0.0  # the descent alone, no hesitation
+    zs = [agent.target[2]]
+    for _ in range(steps):
+        agent.act(obs)
+        zs.append(agent.target[2])
+        if agent.phase != "descend":
+            break
+    return np.array(zs)
+
+
+def test_the_touchdown_caps_only_the_last_part_of_a_fast_descent():
+    """``touchdown_speed_mps`` slows the descent's last ``touchdown_m`` (the pads meet the table
+    gently at any --expert-speed); above it, and without a cap, the descent keeps its speed."""
+    obs = {"robot_eef_pos": np.array([0.7, -0.07, 0.12]),
+           "oracle_right_leg_pos": np.array([0.70, -0.14, 0.013]),
+           "oracle_left_leg_pos": np.array([0.70, 0.0, 0.013])}
+    dt = 0.1
+    fast = _descent_targets(ScriptedExpert("expert", seed=4, speed_scale=4.0), dict(obs))
+    cap = 0.05  # m/s: 5 mm a 10 Hz step, against the operator's ~28 mm at 4x
+    capped_agent = ScriptedExpert("expert", seed=4, speed_scale=4.0, touchdown_speed_mps=cap)
+    capped = _descent_targets(capped_agent, dict(obs))
+    grasp_z = capped[-1]
+    band = capped_agent.p.touchdown_m
+    steps = -np.diff(capped)
+    in_band = capped[:-1] - grasp_z <= band + 1e-9  # the step starts within the band
+    assert in_band.any() and (~in_band).any()
+    assert steps[in_band].max() <= cap * dt + 1e-9
+    assert steps[~in_band].max() > 4 * cap * dt  # above the band: the operator's fast descent
+    assert (-np.diff(fast)).max() > 4 * cap * dt  # no cap: fast all the way down
+    def arrival(zs):  # the step at which the target reaches the grasp height
+        return int(np.argmax(np.abs(zs - zs[-1]) < 1e-9))
+
+    assert arrival(fast) < arrival(capped) <= arrival(fast) + 3  # the cap costs a few steps
+    # a cap above the operator's speed changes nothing: v2's demos (1x, <= 0.09 m/s) are the same
+    slow = _descent_targets(ScriptedExpert("expert", seed=4), dict(obs))
+    slow_capped = _descent_targets(ScriptedExpert("expert", seed=4, touchdown_speed_mps=0.1), dict(obs))
+    assert np.array_equal(slow, slow_capped)
+    with pytest.raises(ValueError, match="touchdown_speed_mps"):
+        ScriptedExpert(touchdown_speed_mps=0.0)

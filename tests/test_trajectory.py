@@ -116,11 +116,39 @@ def test_every_timed_rehang_over_the_pick_area_is_within_the_ur10e_limits(grasp)
     assert names["hook"] < 0.6 * t_seg["hook"]  # to the shackle in well under the v2 time
 
 
+@pytest.mark.parametrize("grasp", [np.array([0.56, -0.02, 0.016]), GRASPS[-1]],
+                         ids=lambda g: "_".join(f"{v:.2f}" for v in g))
+def test_the_fast_presets_rehang_is_within_the_limits_and_its_margin_buys_time(grasp):
+    """config/sim_preset/fast.yaml's rehang (planned at 95 % of the limits, then checked at 100 %)
+    stays within the UR10e's joint limits sampled every 10 ms, and never reaches the shackle later
+    than the same rehang planned at the default 90 %: from where the birds' legs lie (x ~0.56 m)
+    ~0.15 s sooner; far out (x 0.86 m), where a joint's acceleration binds and the move is
+    re-planned, about as soon."""
+    import dataclasses
+
+    from diffusion_policy.env.sim.cell import SimCellConfig
+    from diffusion_policy.env.sim.presets import load_preset
+
+    cfg = SimCellConfig.from_dict(load_preset("fast")["cell"]).rehang_config()
+    assert cfg.plan_margin == 0.95
+    fast = RehangTrajectory(grasp, cfg)
+    t = np.arange(0.0, fast.duration_s, 0.01)
+    chk = T.check_joint_limits(t, fast.at(t)[:, :3], T.MotionLimits())
+    assert chk.within, (grasp, chk)
+    slow = RehangTrajectory(grasp, dataclasses.replace(cfg, plan_margin=0.9))
+    hook = list(fast.names).index("hook")
+    assert fast.waypoint_times_s[hook] <= slow.waypoint_times_s[hook] + 1e-3
+    if grasp[0] < 0.6:
+        assert fast.waypoint_times_s[hook] < slow.waypoint_times_s[hook] - 0.1
+
+
 def test_bad_rehang_profile_and_speed_scale_are_refused():
     with pytest.raises(ValueError, match="rehang.profile"):
         RehangConfig(profile="fast")
     with pytest.raises(ValueError, match="speed_scale"):
         RehangConfig(profile="timed", speed_scale=1.5)
+    with pytest.raises(ValueError, match="plan_margin"):
+        RehangConfig(profile="timed", plan_margin=1.2)
 
 
 def test_the_sim_cell_refuses_a_timed_rehang_its_step_cap_would_clip():

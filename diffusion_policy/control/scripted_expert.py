@@ -55,6 +55,12 @@ class ExpertParams:
     shift_reach_m: float = 0.003
     shift_max_steps: int = 12
     jitter_z_frac: float = 0.3  # corrections are mostly sideways
+    # touchdown: the last ``touchdown_m`` of the descent at most ``touchdown_speed_mps``, so a fast
+    # operator still sets the pads down gently (at the hocks the pads are ~2 mm above the table;
+    # a pad arriving at 0.2-0.36 m/s presses on it harder than the judge's collision force).
+    # None: no cap (cell v2's demos, whose descents are 0.05-0.09 m/s anyway)
+    touchdown_m: float = 0.015
+    touchdown_speed_mps: float | None = None
     # pace: how the phases join (PACES). "operator" (cell v2's demos) waits out each step: the TCP
     # settles above the legs, then on them, before the reaction starts, and the left valve has its
     # own reaction after the shift. "flowing" joins them as a practised operator does: the
@@ -89,26 +95,30 @@ OPERATOR_RANGES = dict(speed_mps=(0.10, 0.18), descend_speed_mps=(0.05, 0.09),
 
 
 def draw_operator(rng: np.random.Generator, speed_scale: float = 1.0,
-                  pace: str = "operator", grasp_height: str = "higher_hock") -> ExpertParams:
+                  pace: str = "operator", grasp_height: str = "higher_hock",
+                  touchdown_speed_mps: float | None = None) -> ExpertParams:
     """One operator from ``OPERATOR_RANGES`` (the draw order is the dataset's: do not reorder);
     ``speed_scale`` scales both speeds after the draw, ``pace`` sets how the phases join
-    (``PACES``) and ``grasp_height`` where the jaws close (``GRASP_HEIGHTS``), so the same seed is
-    the same operator."""
+    (``PACES``), ``grasp_height`` where the jaws close (``GRASP_HEIGHTS``) and
+    ``touchdown_speed_mps`` caps the descent's last ``touchdown_m``, so the same seed is the same
+    operator."""
     drawn = {}
     for name, (lo, hi) in OPERATOR_RANGES.items():
         drawn[name] = int(rng.integers(lo, hi)) if name == "reaction_steps" else float(
             rng.uniform(lo, hi))
     drawn["speed_mps"] *= speed_scale
     drawn["descend_speed_mps"] *= speed_scale
-    return ExpertParams(**drawn, **PACES[pace], grasp_height=grasp_height)
+    return ExpertParams(**drawn, **PACES[pace], grasp_height=grasp_height,
+                        touchdown_speed_mps=touchdown_speed_mps)
 
 
 def add_expert_args(parser) -> None:
     """The command-line flags that choose the expert's speed, pace and grasp height
     (``--expert-speed``, ``--expert-pace``, ``--expert-grasp-height``), as the demo generator and
     the cycle-time benchmarks take them."""
-    parser.add_argument("--expert-speed", type=float, default=1.0,
-                        help="the scripted expert's speed_scale (its operators' speeds times this)")
+    parser.add_argument("--expert-speed", type=float, default=None,
+                        help="the scripted expert's speed_scale (its operators' speeds times this; "
+                             "default 1)")
     parser.add_argument("--expert-pace", choices=sorted(PACES), default=None,
                         help="how the scripted expert joins its phases (default: its own, "
                              "operator, as in cell v2's demos; flowing: it reacts while the arm "
@@ -117,17 +127,27 @@ def add_expert_args(parser) -> None:
                         help="where the expert's jaws close (default: its own, higher_hock, as "
                              "in cell v2's demos; lower_hock: at the lower hock, so neither hock "
                              "is clamped above its centre)")
+    parser.add_argument("--expert-touchdown-speed", type=float, default=None, metavar="M_S",
+                        help="cap the expert's descent to this speed over its last 15 mm (default: "
+                             "no cap, as in cell v2's demos; e.g. 0.1 with a fast --expert-speed, "
+                             "so the pads do not strike the table)")
 
 
 def expert_kwargs(args) -> dict:
     """``ScriptedExpert`` keywords from those flags (empty: the expert's defaults)."""
-    if not args.expert_speed > 0:
-        raise SystemExit(f"error: --expert-speed must be positive, got {args.expert_speed}")
-    out = {"speed_scale": float(args.expert_speed)} if args.expert_speed != 1.0 else {}
+    speed = 1.0 if args.expert_speed is None else args.expert_speed
+    if not speed > 0:
+        raise SystemExit(f"error: --expert-speed must be positive, got {speed}")
+    out = {"speed_scale": float(speed)} if speed != 1.0 else {}
     if args.expert_pace:
         out["pace"] = args.expert_pace
     if args.expert_grasp_height:
         out["grasp_height"] = args.expert_grasp_height
+    touchdown = getattr(args, "expert_touchdown_speed", None)
+    if touchdown is not None:
+        if not touchdown > 0:
+            raise SystemExit(f"error: --expert-touchdown-speed must be positive, got {touchdown}")
+        out["touchdown_speed_mps"] = float(touchdown)
     return out
 
 
@@ -148,7 +168,7 @@ class ScriptedExpert:
                  jaw_half_spacing_m: float = JAW_HALF_SPACING_M, too_low_m: float = 0.035,
                  naive_height_m: float = 0.03, grasp_offset_m=(0.0, 0.0, 0.0),
                  speed_scale: float = 1.0, pace: str = "operator",
-                 grasp_height: str = "higher_hock"):
+                 grasp_height: str = "higher_hock", touchdown_speed_mps: float | None = None):
         if style not in STYLES:
             raise ValueError(f"unknown scripted expert style {style!r}; use one of {', '.join(STYLES)}")
         if not speed_scale > 0:
@@ -158,8 +178,12 @@ class ScriptedExpert:
         if grasp_height not in GRASP_HEIGHTS:
             raise ValueError(f"scripted expert grasp_height={grasp_height!r}: use one of "
                              f"{', '.join(GRASP_HEIGHTS)}")
+        if touchdown_speed_mps is not None and not touchdown_speed_mps > 0:
+            raise ValueError(f"scripted expert touchdown_speed_mps={touchdown_speed_mps}: must be "
+                             "positive (or None: no cap)")
         self.pace = pace
         self.grasp_height = grasp_height
+        self.touchdown_speed_mps = None if touchdown_speed_mps is None else float(touchdown_speed_mps)
         self.style = style
         self.seed = seed
         self.dt = float(control_dt_s)
@@ -175,7 +199,8 @@ class ScriptedExpert:
         # a fresh operator mood per episode, reproducible from (seed, episode count)
         self.rng = np.random.default_rng(None if self.seed is None else [self.seed, self._episode])
         self._episode += 1
-        self.p = draw_operator(self.rng, self.speed_scale, self.pace, self.grasp_height)
+        self.p = draw_operator(self.rng, self.speed_scale, self.pace, self.grasp_height,
+                               self.touchdown_speed_mps)
         self.phase = "approach"
         self.target = None
         self.jaws = np.zeros(2)
@@ -263,7 +288,11 @@ class ScriptedExpert:
                     self.p.approach_z_m - geo.grasp_z):
                 self.jaws[:] = 1.0  # impatient: both valves while still well above the legs
                 self.phase = "hold"
-        self._move_to(goal + self._jitter(), self.p.descend_speed_mps / self.p.speed_mps)
+        speed = self.p.descend_speed_mps
+        if (self.p.touchdown_speed_mps is not None
+                and self.target[2] - goal[2] <= self.p.touchdown_m + 1e-9):
+            speed = min(speed, self.p.touchdown_speed_mps)
+        self._move_to(goal + self._jitter(), speed / self.p.speed_mps)
         # operator: the reaction starts once the TCP is on the spot; flowing: once the commanded
         # target is (the arm is still settling while the operator reacts)
         where = self.target if self.p.react_while_settling else eef

@@ -23,6 +23,7 @@ from typing import Iterator, Sequence
 import numpy as np
 
 from diffusion_policy.control.scripted_expert import add_expert_args, expert_kwargs
+from diffusion_policy.env.sim.presets import add_preset_arg, apply_preset
 from diffusion_policy.scripts import check_episode_args
 from diffusion_policy.env.base import RGB_KEYS
 from diffusion_policy.env.sim_protocol import SEED_SETS
@@ -235,6 +236,7 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
                         "them (e.g. rehang.profile=timed); recorded with each demo, and a store "
                         "holds one set of them")
     add_expert_args(p)
+    add_preset_arg(p)
     p.add_argument("--cell-factory", default=DEFAULT_CELL_FACTORY, help=argparse.SUPPRESS)
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     args = p.parse_args(argv)
@@ -243,6 +245,7 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
         p.error("--image-size must be at least 8")
     from diffusion_policy.common.config import dotlist_overrides
 
+    apply_preset(args)  # recorded as what it expands to: the cell overrides and expert keywords
     args.cell_overrides = dotlist_overrides(args.cell)
     args.expert_kwargs = expert_kwargs(args)
     return args

@@ -1,0 +1,23 @@
+description: >-
+  The fast cell (opt-in, on cell v2's physics and seeds): the arm's servo stiffened, the jaws'
+  regulator at plant air, the timed full-speed rehang with a quicker slide into the shackle, and a
+  4x flowing expert that centres its pads on the lower hock and sets them down gently.
+  Measured in docs/results/fast_preset_v2_amd_epyc_zen1_avx2/.
+cell:
+  osc_kp: 1000.0              # the OSC's stiffest (robosuite's kp limit): settles on a target in ~0.1 s, not ~0.3 s
+  max_step_m: 0.12            # the timed rehang moves up to 0.1 m per 10 Hz step
+  target_interpolation: linear  # each step's target ramped, as the real cell's 250 Hz servo does
+  supply_pressure_mpa: 0.6    # plant air: 61 N a finger against 41 N (docs/grip_physics.md)
+  rehang:
+    profile: timed            # one blended, time-optimal move under the UR10e's limits
+    speed_scale: 1.0          # the limits themselves: 1 m/s TCP, 2 m/s^2 per axis
+    swing_period_s: 0.9       # zero-vibration shaping against the hanging bird's swing
+    entry_speed_mps: 0.5      # the slide into the slots (cell v2: 0.25 m/s, 0.3 m/s^2)
+    entry_accel_mps2: 1.0
+    hook_dwell_s: 0.1
+    plan_margin: 0.95         # planned at 95 % of the limits (cell v2: 90 %), then checked at 100 %
+expert:
+  speed: 4.0
+  pace: flowing
+  grasp_height: lower_hock
+  touchdown_speed_mps: 0.1    # the descent's last 15 mm

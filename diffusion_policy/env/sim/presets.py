@@ -1,0 +1,99 @@
+"""Named settings of the simulated cell and its scripted expert, one YAML file each under
+``config/sim_preset/`` (or any YAML path), so that a long list of ``--cell`` and ``--expert-*``
+flags has one name that the demo generator and the cycle-time benchmarks share::
+
+    python benchmarks/cycle_time.py --preset fast --seeds dev --n 30
+    python -m diffusion_policy.scripts.generate_sim_demos --preset fast --n 50 --cameras none -o ...
+
+A preset file holds ``cell:`` (sim cell overrides, the keys ``--cell`` takes) and ``expert:``
+(``speed``, ``pace``, ``grasp_height``, ``touchdown_speed_mps``: the ``--expert-*`` flags). Flags
+given on the command line win over the preset's. A preset changes no default: without it every
+command runs cell v2 as it was.
+"""
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+EXPERT_KEYS = {"speed": "expert_speed", "pace": "expert_pace", "grasp_height": "expert_grasp_height",
+               "touchdown_speed_mps": "expert_touchdown_speed"}
+
+
+def preset_dir() -> Path:
+    from diffusion_policy import CONFIG_DIR
+
+    return CONFIG_DIR / "sim_preset"
+
+
+def available_presets() -> list[str]:
+    return sorted(p.stem for p in preset_dir().glob("*.yaml"))
+
+
+def load_preset(name: str) -> dict:
+    """``{"cell": {...}, "expert": {...}}`` from ``config/sim_preset/<name>.yaml`` or a YAML path;
+    a missing file or an unknown key is one line naming the file and the fix."""
+    import yaml
+
+    path = Path(name) if name.endswith((".yaml", ".yml")) else preset_dir() / f"{name}.yaml"
+    if not path.is_file():
+        raise SystemExit(f"error: --preset {name}: no such preset ({path}); use one of "
+                         f"{', '.join(available_presets()) or 'none'} or a YAML file's path")
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as e:
+        raise SystemExit(f"error: preset file {path}: not valid YAML ({e}); fix the file") from None
+    if not isinstance(data, dict) or set(data) - {"cell", "expert", "description"}:
+        raise SystemExit(f"error: preset file {path}: top-level keys must be among cell, expert, "
+                         f"description (got {sorted(data) if isinstance(data, dict) else data!r})")
+    cell, expert = data.get("cell") or {}, data.get("expert") or {}
+    bad = sorted(set(expert) - set(EXPERT_KEYS))
+    if not isinstance(cell, dict) or not isinstance(expert, dict) or bad:
+        raise SystemExit(f"error: preset file {path}: key 'expert' takes {', '.join(EXPERT_KEYS)}"
+                         + (f" (unknown: {', '.join(bad)})" if bad else "")
+                         + "; 'cell' and 'expert' are mappings")
+    from diffusion_policy.env.sim.cell import SimCellConfig
+
+    try:  # every cell key checked now, by the cell's own validation
+        SimCellConfig.from_dict(cell)
+    except (ValueError, TypeError) as e:
+        raise SystemExit(f"error: preset file {path}: key 'cell': {e}") from None
+    return {"name": name, "path": str(path), "cell": cell, "expert": expert}
+
+
+def add_preset_arg(parser: argparse.ArgumentParser) -> None:
+    names = ", ".join(available_presets())
+    parser.add_argument("--preset", default=None, metavar="NAME",
+                        help=f"a named set of cell and expert settings (config/sim_preset/: {names}; "
+                             "or a YAML path); --cell and --expert-* flags given too win over it")
+
+
+def cell_items(preset: dict | None) -> list[str]:
+    """A loaded preset's cell overrides as ``key=value`` items, the form ``--cell`` takes."""
+    return _dotlist(preset["cell"]) if preset else []
+
+
+def _dotlist(d: dict, prefix: str = "") -> list[str]:
+    import json
+
+    out = []
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out += _dotlist(v, f"{prefix}{k}.")
+        else:  # JSON is YAML: null, lists and numbers read back as they were
+            out.append(f"{prefix}{k}={json.dumps(v)}")
+    return out
+
+
+def apply_preset(args: argparse.Namespace) -> dict | None:
+    """Fold ``args.preset`` into ``args``: its cell overrides go before ``args.cell`` (so a
+    ``--cell`` flag overrides them) and its expert settings fill the ``--expert-*`` flags that were
+    not given. Returns the loaded preset (None without ``--preset``)."""
+    name = getattr(args, "preset", None)
+    if not name:
+        return None
+    preset = load_preset(name)
+    args.cell = _dotlist(preset["cell"]) + list(getattr(args, "cell", []) or [])
+    for key, attr in EXPERT_KEYS.items():
+        if key in preset["expert"] and getattr(args, attr, None) is None:
+            setattr(args, attr, preset["expert"][key])
+    return preset

@@ -1,0 +1,99 @@
+"""Named sim presets (config/sim_preset/): what they expand to, that command-line flags win over
+them, and that a bad file is one line naming it."""
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+from diffusion_policy.common.config import dotlist_overrides
+from diffusion_policy.control.scripted_expert import add_expert_args, expert_kwargs
+from diffusion_policy.env.sim.cell import SimCellConfig
+from diffusion_policy.env.sim.presets import (add_preset_arg, apply_preset, available_presets,
+                                              cell_items, load_preset)
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _parse(argv):
+    p = argparse.ArgumentParser()
+    p.add_argument("--cell", action="append", default=[])
+    add_expert_args(p)
+    add_preset_arg(p)
+    args = p.parse_args(argv)
+    apply_preset(args)
+    return args
+
+
+def test_every_shipped_preset_loads_and_round_trips_through_the_cell_flags():
+    assert "fast" in available_presets()
+    for name in available_presets():
+        p = load_preset(name)
+        assert dotlist_overrides(cell_items(p)) == p["cell"]  # --cell items read back the same
+        SimCellConfig.from_dict(p["cell"])  # a valid cell
+
+
+def test_the_fast_preset_expands_to_its_cell_and_expert_and_flags_win():
+    args = _parse(["--preset", "fast"])
+    cell = dotlist_overrides(args.cell)
+    assert cell == load_preset("fast")["cell"]
+    assert cell["rehang"]["profile"] == "timed" and cell["supply_pressure_mpa"] == 0.6
+    assert expert_kwargs(args) == {"speed_scale": 4.0, "pace": "flowing", "grasp_height": "lower_hock",
+                                   "touchdown_speed_mps": 0.1}
+    args = _parse(["--preset", "fast", "--cell", "supply_pressure_mpa=0.4", "--expert-speed", "2",
+                   "--expert-grasp-height", "higher_hock"])
+    cell = dotlist_overrides(args.cell)
+    assert cell["supply_pressure_mpa"] == 0.4 and cell["osc_kp"] == 1000.0
+    kw = expert_kwargs(args)
+    assert kw["speed_scale"] == 2.0 and kw["grasp_height"] == "higher_hock" and kw["pace"] == "flowing"
+    # without --preset nothing changes: v2's expert and cell
+    args = _parse([])
+    assert args.cell == [] and expert_kwargs(args) == {}
+
+
+def test_a_bad_preset_is_one_line_naming_the_file(tmp_path):
+    with pytest.raises(SystemExit, match="no such preset.*fast"):
+        load_preset("fastest")
+    bad = tmp_path / "p.yaml"
+    bad.write_text("cell: {osc_kp: 1000}\nexpert: {speedy: 3}\n")
+    with pytest.raises(SystemExit, match=r"p\.yaml.*unknown: speedy"):
+        load_preset(str(bad))
+    bad.write_text("cell: {rehang: {profile: wobbly}}\n")
+    with pytest.raises(SystemExit, match=r"p\.yaml: key 'cell'.*profile"):
+        load_preset(str(bad))
+    bad.write_text("cel: {}\n")
+    with pytest.raises(SystemExit, match="top-level keys"):
+        load_preset(str(bad))
+
+
+def test_the_speed_sweep_under_a_preset_keeps_each_points_speed_and_the_flags_on_top(monkeypatch, tmp_path):
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    import cycle_time as ct
+
+    monkeypatch.setitem(sys.modules, "cycle_time", ct)
+    spec = importlib.util.spec_from_file_location("rehang_speed_sweep", ROOT / "benchmarks" / "rehang_speed_sweep.py")
+    sweep = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(sweep)
+    seen = []
+
+    def fake_run_agent(target, ns):
+        seen.append((ns.cell_cfg, ct.expert_kwargs(ns)))
+        return "scripted", [{"exemplar": "chi_1", "seed": 1, "success": True, "pads_above_hock_m": {}}], 0.0
+
+    monkeypatch.setattr(ct, "run_agent", fake_run_agent)
+    monkeypatch.setattr(sweep, "_plot", lambda rows, path: None)
+    assert sweep.main(["--preset", "fast", "--scales", "0.5,1.0", "--n", "1", "--out", str(tmp_path),
+                       "--cell", "rehang.hook_dwell_s=0.3", "--expert-touchdown-speed", "0.05"]) == 0
+    (seg, kw0), (half, kw1), (full, _) = seen
+    assert seg["rehang"]["profile"] == "segments" and seg["osc_kp"] == 1000.0  # the reference point
+    assert half["rehang"]["speed_scale"] == 0.5 and full["rehang"]["speed_scale"] == 1.0
+    assert half["rehang"]["swing_period_s"] == 0.9  # the preset's shaping
+    assert half["rehang"]["entry_speed_mps"] == 0.5 and half["supply_pressure_mpa"] == 0.6
+    assert seg["rehang"]["hook_dwell_s"] == half["rehang"]["hook_dwell_s"] == 0.3  # --cell on top
+    assert kw0 == kw1 and kw1["speed_scale"] == 4.0 and kw1["touchdown_speed_mps"] == 0.05
+    rec = json.loads((tmp_path / "sweep.json").read_text())
+    assert rec["preset"] == "fast" and rec["expert_touchdown_speed_mps"] == 0.05
