@@ -46,8 +46,8 @@ def main(argv=None) -> int:
     # every point: the preset's cell, then the point's own settings, then the --cell flags
     base = cell_items(preset)
     if args.swing_period is None:
-        args.swing_period = ((preset or {}).get("cell", {}).get("rehang", {}).get(
-            "swing_period_s", 0.9) if preset else 0.9)
+        args.swing_period = (preset["cell"].get("rehang", {}).get("swing_period_s", 0.9)
+                             if preset else 0.9)
     from diffusion_policy.scripts.eval_sim import source_commit
 
     source_commit()  # the code that runs, read before it runs (kept for the results file)

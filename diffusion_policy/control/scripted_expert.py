@@ -26,6 +26,7 @@ from ..action import ACTION_DIM
 
 STYLES = ("expert", "naive", "too_low", "early_close", "one_leg", "collide")
 JAW_HALF_SPACING_M = 0.07  # jaw centres at TCP y +- this
+PAD_HALF_HEIGHT_M = 0.016  # the pads reach this far below the TCP (env/sim/dual_jaw_gripper.py)
 
 
 @dataclass
@@ -61,6 +62,12 @@ class ExpertParams:
     # None: no cap (cell v2's demos, whose descents are 0.05-0.09 m/s anyway)
     touchdown_m: float = 0.015
     touchdown_speed_mps: float | None = None
+    # pad clearance: the TCP never aims lower than the pads' lower edges this far above the table
+    # (z = 0). A hock lies ~13-20 mm up and the pads reach 16 mm below the TCP, so a grasp centred
+    # on a low hock presses the pads on the table: a compliant servo rests them there, a stiff
+    # one (the real arm's; osc_kp=1000) pushes harder than the judge's collision force.
+    # None: no floor (cell v2's demos)
+    pad_clearance_m: float | None = None
     # pace: how the phases join (PACES). "operator" (cell v2's demos) waits out each step: the TCP
     # settles above the legs, then on them, before the reaction starts, and the left valve has its
     # own reaction after the shift. "flowing" joins them as a practised operator does: the
@@ -96,12 +103,13 @@ OPERATOR_RANGES = dict(speed_mps=(0.10, 0.18), descend_speed_mps=(0.05, 0.09),
 
 def draw_operator(rng: np.random.Generator, speed_scale: float = 1.0,
                   pace: str = "operator", grasp_height: str = "higher_hock",
-                  touchdown_speed_mps: float | None = None) -> ExpertParams:
+                  touchdown_speed_mps: float | None = None,
+                  pad_clearance_m: float | None = None) -> ExpertParams:
     """One operator from ``OPERATOR_RANGES`` (the draw order is the dataset's: do not reorder);
     ``speed_scale`` scales both speeds after the draw, ``pace`` sets how the phases join
     (``PACES``), ``grasp_height`` where the jaws close (``GRASP_HEIGHTS``) and
-    ``touchdown_speed_mps`` caps the descent's last ``touchdown_m``, so the same seed is the same
-    operator."""
+    ``touchdown_speed_mps`` caps the descent's last ``touchdown_m`` and ``pad_clearance_m`` keeps
+    the pads off the table, so the same seed is the same operator."""
     drawn = {}
     for name, (lo, hi) in OPERATOR_RANGES.items():
         drawn[name] = int(rng.integers(lo, hi)) if name == "reaction_steps" else float(
@@ -109,7 +117,7 @@ def draw_operator(rng: np.random.Generator, speed_scale: float = 1.0,
     drawn["speed_mps"] *= speed_scale
     drawn["descend_speed_mps"] *= speed_scale
     return ExpertParams(**drawn, **PACES[pace], grasp_height=grasp_height,
-                        touchdown_speed_mps=touchdown_speed_mps)
+                        touchdown_speed_mps=touchdown_speed_mps, pad_clearance_m=pad_clearance_m)
 
 
 def add_expert_args(parser) -> None:
@@ -131,6 +139,10 @@ def add_expert_args(parser) -> None:
                         help="cap the expert's descent to this speed over its last 15 mm (default: "
                              "no cap, as in cell v2's demos; e.g. 0.1 with a fast --expert-speed, "
                              "so the pads do not strike the table)")
+    parser.add_argument("--expert-pad-clearance", type=float, default=None, metavar="M",
+                        help="never aim the TCP so low that the pads' lower edges come within M of "
+                             "the table (default: no floor, as in cell v2's demos; e.g. 0.002 with "
+                             "a stiff servo, osc_kp=1000)")
 
 
 def expert_kwargs(args) -> dict:
@@ -148,6 +160,11 @@ def expert_kwargs(args) -> dict:
         if not touchdown > 0:
             raise SystemExit(f"error: --expert-touchdown-speed must be positive, got {touchdown}")
         out["touchdown_speed_mps"] = float(touchdown)
+    clearance = getattr(args, "expert_pad_clearance", None)
+    if clearance is not None:
+        if not clearance >= 0:
+            raise SystemExit(f"error: --expert-pad-clearance must be >= 0, got {clearance}")
+        out["pad_clearance_m"] = float(clearance)
     return out
 
 
@@ -168,7 +185,8 @@ class ScriptedExpert:
                  jaw_half_spacing_m: float = JAW_HALF_SPACING_M, too_low_m: float = 0.035,
                  naive_height_m: float = 0.03, grasp_offset_m=(0.0, 0.0, 0.0),
                  speed_scale: float = 1.0, pace: str = "operator",
-                 grasp_height: str = "higher_hock", touchdown_speed_mps: float | None = None):
+                 grasp_height: str = "higher_hock", touchdown_speed_mps: float | None = None,
+                 pad_clearance_m: float | None = None):
         if style not in STYLES:
             raise ValueError(f"unknown scripted expert style {style!r}; use one of {', '.join(STYLES)}")
         if not speed_scale > 0:
@@ -183,7 +201,11 @@ class ScriptedExpert:
                              "positive (or None: no cap)")
         self.pace = pace
         self.grasp_height = grasp_height
+        if pad_clearance_m is not None and not pad_clearance_m >= 0:
+            raise ValueError(f"scripted expert pad_clearance_m={pad_clearance_m}: must be >= 0 "
+                             "(or None: no floor)")
         self.touchdown_speed_mps = None if touchdown_speed_mps is None else float(touchdown_speed_mps)
+        self.pad_clearance_m = None if pad_clearance_m is None else float(pad_clearance_m)
         self.style = style
         self.seed = seed
         self.dt = float(control_dt_s)
@@ -200,7 +222,7 @@ class ScriptedExpert:
         self.rng = np.random.default_rng(None if self.seed is None else [self.seed, self._episode])
         self._episode += 1
         self.p = draw_operator(self.rng, self.speed_scale, self.pace, self.grasp_height,
-                               self.touchdown_speed_mps)
+                               self.touchdown_speed_mps, self.pad_clearance_m)
         self.phase = "approach"
         self.target = None
         self.jaws = np.zeros(2)
@@ -241,6 +263,8 @@ class ScriptedExpert:
         if self.style == "naive":  # the first view only, both jaws together, fixed height
             left, right = self.first_view
         grasp_z = GRASP_HEIGHTS[self.p.grasp_height](left[2], right[2]) + self.p.grasp_dz_m
+        if self.p.pad_clearance_m is not None:
+            grasp_z = max(grasp_z, PAD_HALF_HEIGHT_M + self.p.pad_clearance_m)
         if self.style == "too_low":  # along the legs, towards the body (legs point along -x)
             heading = self._heading(obs)
             left = left + self.too_low_m * heading

@@ -1,7 +1,8 @@
 description: >-
   The fast cell (opt-in, on cell v2's physics and seeds): the arm's servo stiffened, the jaws'
   regulator at plant air, the timed full-speed rehang with a quicker slide into the shackle, and a
-  4x flowing expert that centres its pads on the lower hock and sets them down gently.
+  4x flowing expert that centres its pads on the lower hock, keeps them off the table and sets
+  them down gently.
   Measured in docs/results/fast_preset_v2_amd_epyc_zen1_avx2/.
 cell:
   osc_kp: 1000.0              # the OSC's stiffest (robosuite's kp limit): settles on a target in ~0.1 s, not ~0.3 s
@@ -21,3 +22,4 @@ expert:
   pace: flowing
   grasp_height: lower_hock
   touchdown_speed_mps: 0.1    # the descent's last 15 mm
+  pad_clearance_m: 0.002      # the pads' lower edges at least 2 mm above the table

@@ -6,7 +6,8 @@ flags has one name that the demo generator and the cycle-time benchmarks share::
     python -m diffusion_policy.scripts.generate_sim_demos --preset fast --n 50 --cameras none -o ...
 
 A preset file holds ``cell:`` (sim cell overrides, the keys ``--cell`` takes) and ``expert:``
-(``speed``, ``pace``, ``grasp_height``, ``touchdown_speed_mps``: the ``--expert-*`` flags). Flags
+(``speed``, ``pace``, ``grasp_height``, ``touchdown_speed_mps``, ``pad_clearance_m``: the
+``--expert-*`` flags). Flags
 given on the command line win over the preset's. A preset changes no default: without it every
 command runs cell v2 as it was.
 """
@@ -16,7 +17,7 @@ import argparse
 from pathlib import Path
 
 EXPERT_KEYS = {"speed": "expert_speed", "pace": "expert_pace", "grasp_height": "expert_grasp_height",
-               "touchdown_speed_mps": "expert_touchdown_speed"}
+               "touchdown_speed_mps": "expert_touchdown_speed", "pad_clearance_m": "expert_pad_clearance"}
 
 
 def preset_dir() -> Path:
