@@ -167,3 +167,32 @@ def test_the_touchdown_caps_only_the_last_part_of_a_fast_descent():
     assert np.array_equal(slow, slow_capped)
     with pytest.raises(ValueError, match="touchdown_speed_mps"):
         ScriptedExpert(touchdown_speed_mps=0.0)
+
+
+def test_the_pad_clearance_keeps_the_pads_off_the_table_and_only_raises_low_grasps():
+    """With ``pad_clearance_m`` the TCP never aims below the pads' half height plus the clearance
+    (the pads' lower edges stay that far above the table, z = 0); a grasp already above it, and
+    every grasp without the option, is where the grasp-height rule puts it."""
+    from diffusion_policy.control.scripted_expert import PAD_HALF_HEIGHT_M
+    from diffusion_policy.env.sim.dual_jaw_gripper import PAD_HALF_HEIGHT_M as GRIPPER_PADS
+
+    assert PAD_HALF_HEIGHT_M == GRIPPER_PADS  # the expert's copy of the gripper's geometry
+
+    def spot(hock_z, clearance):
+        obs = {"robot_eef_pos": np.array([0.7, 0.0, 0.15]),
+               "oracle_right_leg_pos": np.array([0.70, -0.07, hock_z]),
+               "oracle_left_leg_pos": np.array([0.70, 0.07, hock_z + 0.004])}
+        agent = ScriptedExpert("expert", seed=2, grasp_height="lower_hock", pad_clearance_m=clearance)
+        agent.phase = "descend"
+        for _ in range(200):
+            agent.act(obs)
+        return agent.target[2], agent.p.grasp_dz_m
+
+    z, dz = spot(0.010, None)
+    assert z == pytest.approx(0.010 + dz, abs=2e-3)  # pads 6 mm into the table's plane
+    z, _ = spot(0.010, 0.002)
+    assert z == pytest.approx(PAD_HALF_HEIGHT_M + 0.002, abs=2e-3)
+    z, dz = spot(0.022, 0.002)
+    assert z == pytest.approx(0.022 + dz, abs=2e-3)  # a high hock: unchanged
+    with pytest.raises(ValueError, match="pad_clearance_m"):
+        ScriptedExpert(pad_clearance_m=-0.001)
