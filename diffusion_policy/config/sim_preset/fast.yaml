@@ -14,7 +14,7 @@ cell:
     speed_scale: 1.0          # the limits themselves: 1 m/s TCP, 2 m/s^2 per axis
     swing_period_s: 0.9       # zero-vibration shaping against the hanging bird's swing
     entry_speed_mps: 0.5      # the slide into the slots (cell v2: 0.25 m/s, 0.3 m/s^2)
-    entry_accel_mps2: 1.0
+    entry_accel_mps2: 0.8      # 1.0 grazed the shackle bar (2 mm from the gripper at the hook) in 2 of 90 dev birds
     hook_dwell_s: 0.1
     plan_margin: 0.95         # planned at 95 % of the limits (cell v2: 90 %), then checked at 100 %
 expert:
