@@ -453,6 +453,7 @@ def main(argv=None) -> int:
         "expert_speed_scale": 1.0 if args.expert_speed is None else args.expert_speed,
         "expert_pace": args.expert_pace, "expert_grasp_height": args.expert_grasp_height,
         "expert_touchdown_speed_mps": args.expert_touchdown_speed,
+        "expert_kwargs": expert_kwargs(args),  # everything the scripted expert was given
         "real_cell_overrides": args.real_set,
         "targets": {"expert": TARGETS, "learned": LEARNED_TARGETS},
         "finished_at": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),

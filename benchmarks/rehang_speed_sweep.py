@@ -107,7 +107,8 @@ def main(argv=None) -> int:
         seed_set=args.seeds, n_per_exemplar=args.n, preset=args.preset,
         expert_speed_scale=1.0 if args.expert_speed is None else args.expert_speed,
         expert_pace=args.expert_pace, expert_grasp_height=args.expert_grasp_height,
-        expert_touchdown_speed_mps=args.expert_touchdown_speed, points=rows,
+        expert_touchdown_speed_mps=args.expert_touchdown_speed,
+        expert_kwargs=ct.expert_kwargs(args), points=rows,
         fastest_at_95=None if best is None else best["label"]))
     _plot(rows, out / "sweep.png")
     print(f"wrote {out / 'sweep.json'} and {out / 'sweep.png'}")

@@ -97,3 +97,4 @@ def test_the_speed_sweep_under_a_preset_keeps_each_points_speed_and_the_flags_on
     assert kw0 == kw1 and kw1["speed_scale"] == 4.0 and kw1["touchdown_speed_mps"] == 0.05
     rec = json.loads((tmp_path / "sweep.json").read_text())
     assert rec["preset"] == "fast" and rec["expert_touchdown_speed_mps"] == 0.05
+    assert rec["expert_kwargs"]["pad_clearance_m"] == 0.002 and rec["expert_kwargs"]["speed_scale"] == 4.0
