@@ -9,6 +9,9 @@ cell:
   max_step_m: 0.12            # the timed rehang moves up to 0.1 m per 10 Hz step
   target_interpolation: linear  # each step's target ramped, as the real cell's 250 Hz servo does
   supply_pressure_mpa: 0.6    # plant air: 61 N a finger against 41 N (docs/grip_physics.md)
+  # a safety floor for any policy (cell v2: 5 mm): no target puts the pads' lower edges (16 mm
+  # below the TCP) into the table, which the stiff servo would press on; the expert aims 2 mm higher
+  workspace_low_m: [0.3, -0.6, 0.016]
   rehang:
     profile: timed            # one blended, time-optimal move under the UR10e's limits
     speed_scale: 1.0          # the limits themselves: 1 m/s TCP, 2 m/s^2 per axis
