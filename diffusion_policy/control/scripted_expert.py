@@ -121,9 +121,10 @@ def draw_operator(rng: np.random.Generator, speed_scale: float = 1.0,
 
 
 def add_expert_args(parser) -> None:
-    """The command-line flags that choose the expert's speed, pace and grasp height
-    (``--expert-speed``, ``--expert-pace``, ``--expert-grasp-height``), as the demo generator and
-    the cycle-time benchmarks take them."""
+    """The command-line flags that choose the expert's speed, pace, grasp height, touchdown speed
+    and pad clearance (``--expert-speed``, ``--expert-pace``, ``--expert-grasp-height``,
+    ``--expert-touchdown-speed``, ``--expert-pad-clearance``), as the demo generator and the
+    cycle-time benchmarks take them (``--preset`` may fill them: ``env/sim/presets.py``)."""
     parser.add_argument("--expert-speed", type=float, default=None,
                         help="the scripted expert's speed_scale (its operators' speeds times this; "
                              "default 1)")
@@ -199,11 +200,11 @@ class ScriptedExpert:
         if touchdown_speed_mps is not None and not touchdown_speed_mps > 0:
             raise ValueError(f"scripted expert touchdown_speed_mps={touchdown_speed_mps}: must be "
                              "positive (or None: no cap)")
-        self.pace = pace
-        self.grasp_height = grasp_height
         if pad_clearance_m is not None and not pad_clearance_m >= 0:
             raise ValueError(f"scripted expert pad_clearance_m={pad_clearance_m}: must be >= 0 "
                              "(or None: no floor)")
+        self.pace = pace
+        self.grasp_height = grasp_height
         self.touchdown_speed_mps = None if touchdown_speed_mps is None else float(touchdown_speed_mps)
         self.pad_clearance_m = None if pad_clearance_m is None else float(pad_clearance_m)
         self.style = style
