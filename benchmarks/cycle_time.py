@@ -265,7 +265,8 @@ def run_real_cell(args, n: int) -> list[dict]:
         ctrl = HybridController(cell, HybridConfig(max_pick_time_s=args.max_pick_time,
                                                    timing="timed"))
         slip0 = limited0 = 0  # the sim's slip and the controller's counter run across episodes
-        for task in tqdm(runner.tasks(), desc="cycle real cell (sim hardware)", unit="ep",
+        tasks = runner.tasks()
+        for task in tqdm(tasks, desc="cycle real cell (sim hardware)", unit="ep",
                          disable=args.no_progress):
             expert = ScriptedExpert(seed=int(task.seed), control_dt_s=dt, **expert_kwargs(args))
             res = ctrl.run_episode(WithGroundTruth(expert, cell.sim), seed=int(task.seed),
@@ -281,6 +282,14 @@ def run_real_cell(args, n: int) -> list[dict]:
                 "n_step_limited": int(rec["info"].get("n_step_limited") or 0) - limited0})
             slip0 = float(sim["realtime_slip_s"])
             limited0 = int(rec["info"].get("n_step_limited") or 0)
+            if rec["info"]["faults"]:  # latched: the cell refuses the next reset until recovered
+                left = len(tasks) - len(out)
+                if left:
+                    print(f"real cell: fault(s) {', '.join(rec['info']['faults'])} latched in "
+                          f"{task.exemplar} seed {task.seed}: its other {left} episode(s) are not "
+                          "run (a latched fault waits for the operator's recovery); the episodes "
+                          "so far are kept", flush=True)
+                break
     return out
 
 

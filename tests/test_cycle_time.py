@@ -130,3 +130,54 @@ def test_the_speed_sweep_hands_every_expert_flag_to_the_picks(monkeypatch, tmp_p
 
     rec = json.loads((tmp_path / "sweep.json").read_text())
     assert rec["expert_grasp_height"] == "lower_hock" and rec["expert_pace"] == "flowing"
+
+
+def test_a_latched_fault_on_the_real_stack_ends_its_episodes_and_keeps_them(monkeypatch, capsys):
+    """A protective stop latches the real cell (its next reset raises CellNotReady until the
+    operator recovers it): the benchmark must stop its real-cell episodes there and keep what it
+    recorded, not lose the whole run to the next reset."""
+    import argparse
+
+    import diffusion_policy.control.hybrid as hybrid
+    import diffusion_policy.env.real.real_cell as real_cell
+    import diffusion_policy.env.real.sim_hardware as sim_hardware
+
+    class FakeCell:
+        control_dt_s, sim = 0.1, None
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            return False
+
+    episodes = iter([[], ["protective_stop"], []])
+
+    class FakeController:
+        def __init__(self, cell, cfg):
+            pass
+
+        def run_episode(self, agent, seed, reset_options):
+            faults = next(episodes)
+
+            class R:
+                pick_time_s = 2.0
+
+                @staticmethod
+                def to_dict():
+                    return {"commanded_jaws": [[0.1, 0, 0]],
+                            "info": {"faults": faults, "sim_info": {
+                                "success": not faults, "failure_reason": "collision" if faults else None,
+                                "realtime_slip_s": 0.0, "release_time_s": 5.0}}}
+            return R()
+
+    monkeypatch.setattr(real_cell, "RealCell", lambda cfg: FakeCell())
+    monkeypatch.setattr(hybrid, "HybridController", FakeController)
+    monkeypatch.setattr(sim_hardware, "WithGroundTruth", lambda expert, sim: expert)
+    args = argparse.Namespace(exemplars=["chi_1"], seeds="test", seed=None, cell_cfg={}, real_cfg={},
+                              max_pick_time=15.0, no_progress=True, expert_speed=None,
+                              expert_pace=None, expert_grasp_height=None)
+    out = ct.run_real_cell(args, 3)
+    assert [r["faults"] for r in out] == [[], ["protective_stop"]]  # the third is not run
+    assert out[0]["success"] and not out[1]["success"] and out[1]["failure_reason"] == "collision"
+    assert "its other 1 episode(s) are not run" in capsys.readouterr().out
