@@ -41,8 +41,7 @@ def main(argv=None) -> int:
     p.add_argument("--no-segments", action="store_true", help="skip the segments reference point")
     p.add_argument("--out", required=True, help="folder for sweep.json and sweep.png")
     args = p.parse_args(argv)
-    user_cell = list(args.cell)
-    preset = ct.apply_preset(args)  # fills the --expert-* flags not given
+    preset = ct.apply_preset(args, fold_cell=False)  # fills the --expert-* flags not given
     # every point: the preset's cell, then the point's own settings, then the --cell flags
     base = cell_items(preset)
     if args.swing_period is None:
@@ -69,7 +68,7 @@ def main(argv=None) -> int:
     for label, scale, cell in points:
         ns = argparse.Namespace(exemplars=args.exemplars.split(","), n=args.n, seeds=args.seeds,
                                 seed=None, workers=args.workers, max_pick_time=15.0, near_m=0.03,
-                                no_progress=False, cell=cell + user_cell,
+                                no_progress=False, cell=cell + list(args.cell),
                                 # every --expert-* flag, as cycle_time's main would pass it
                                 **{k: v for k, v in vars(args).items() if k.startswith("expert_")})
         ns.cell_cfg = ct.cell_overrides(ns.cell)  # as cycle_time's main parses --cell

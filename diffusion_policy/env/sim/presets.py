@@ -85,15 +85,17 @@ def _dotlist(d: dict, prefix: str = "") -> list[str]:
     return out
 
 
-def apply_preset(args: argparse.Namespace) -> dict | None:
+def apply_preset(args: argparse.Namespace, fold_cell: bool = True) -> dict | None:
     """Fold ``args.preset`` into ``args``: its cell overrides go before ``args.cell`` (so a
-    ``--cell`` flag overrides them) and its expert settings fill the ``--expert-*`` flags that were
-    not given. Returns the loaded preset (None without ``--preset``)."""
+    ``--cell`` flag overrides them; ``fold_cell=False`` leaves ``args.cell`` alone for a caller
+    that places ``cell_items(preset)`` itself) and its expert settings fill the ``--expert-*``
+    flags that were not given. Returns the loaded preset (None without ``--preset``)."""
     name = getattr(args, "preset", None)
     if not name:
         return None
     preset = load_preset(name)
-    args.cell = _dotlist(preset["cell"]) + list(getattr(args, "cell", []) or [])
+    if fold_cell:
+        args.cell = cell_items(preset) + list(getattr(args, "cell", []) or [])
     for key, attr in EXPERT_KEYS.items():
         if key in preset["expert"] and getattr(args, attr, None) is None:
             setattr(args, attr, preset["expert"][key])
