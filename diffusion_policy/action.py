@@ -200,7 +200,9 @@ class RehangConfig:
 
     1. ``lift``      g + (0, 0, lift_m): straight up, clear of the table (>= 50 mm, the paper's
                      success height), slow, so a slip shows here and not mid-transfer.
-    2. ``retreat``   up to ``transfer_z_m`` above the grasp: the hanging bird clears the table edge.
+    2. ``retreat``   up to ``transfer_z_m`` above the grasp: the hanging bird clears the table edge
+                     (or up to ``clear_z_m``, lower: the bird off the table, the rest of the
+                     rise joined to the transfer as one diagonal).
     3. ``transfer``  across at ``transfer_z_m`` to ``approach_offset_m`` before the shackle.
     4. ``approach``  to the same offset at hook height + ``hook_clearance_m``: legs above slots.
     5. ``hook``      onto ``s``: the legs drop into the shackle slots. The arm then holds ``s``
@@ -253,6 +255,14 @@ class RehangConfig:
     # timed: each move is planned at this fraction of the limits, then checked in joint space at
     # the full limits (and re-planned slower if a sample between the planner's grid points exceeds)
     plan_margin: float = 0.9
+    # the retreat waypoint's height: straight up from the grasp to here, then on towards the
+    # transfer waypoint (a diagonal when lower than transfer_z_m); None: transfer_z_m, so the whole
+    # rise is vertical. High enough that the hanging bird is off the table before it goes sideways
+    clear_z_m: float | None = None
+    # timed: the base axes the swing shaper acts on: "xyz" (all) or "xy" (the horizontal motion
+    # only, which is what swings a hanging bird; the rise keeps its unshaped timing, so the bird
+    # goes up first and sideways later: control/trajectory.py, shaped)
+    swing_axes: str = "xyz"
 
     def __post_init__(self):
         if self.profile not in ("segments", "timed"):
@@ -275,6 +285,11 @@ class RehangConfig:
         if not 0 < self.plan_margin <= 1:
             raise ValueError(f"rehang plan_margin={self.plan_margin}: use (0, 1], the fraction of the "
                              "limits a move is planned at")
+        if self.clear_z_m is not None and not self.clear_z_m > 0:
+            raise ValueError(f"rehang clear_z_m={self.clear_z_m}: use a height above the table "
+                             "(> 0 m) or null (straight up to transfer_z_m)")
+        if self.swing_axes not in ("xyz", "xy"):
+            raise ValueError(f"rehang swing_axes={self.swing_axes!r}: use 'xyz' or 'xy'")
         if self.smooth_s is not None and self.smooth_s < 0:
             raise ValueError(f"rehang.smooth_s must be >= 0 (or null), got {self.smooth_s}")
         for name in ("hook_dwell_s", "release_dwell_s"):
@@ -327,7 +342,8 @@ class RehangTrajectory:
         lift = g + np.array([0.0, 0.0, cfg.lift_m])
         up = np.array([0.0, 0.0, cfg.hook_clearance_m])
         z_transfer = max(cfg.transfer_z_m, lift[2])
-        retreat = np.array([g[0], g[1], z_transfer])
+        z_retreat = z_transfer if cfg.clear_z_m is None else min(z_transfer, max(cfg.clear_z_m, lift[2]))
+        retreat = np.array([g[0], g[1], z_retreat])
         if cfg.entry == "side":  # across in front of the slots at entry height, in, then down
             transfer = s + off + up
             approach = s + up
@@ -362,7 +378,8 @@ class RehangTrajectory:
         # line: the blend is at the transfer corner), shaped to stop swing-free before the slots
         m = cfg.plan_margin
         main = plan_move(np.concatenate([self.grasp_pos[None], w[:3]]), lim, [0.0, cfg.blend_m],
-                         cfg.swing_period_s, smooth_s=cfg.smooth_s, margin=m)
+                         cfg.swing_period_s, smooth_s=cfg.smooth_s, margin=m,
+                         shape_axes=cfg.swing_axes)
         entry = plan_move(w[2:4], slow, q_seed=main.q_end, margin=m)
         hook = plan_move(w[3:5], slow, q_seed=entry.q_end, margin=m)
         withdraw = plan_move(w[5:7], lim, q_seed=hook.q_end, margin=m)

@@ -169,18 +169,34 @@ def shaper(period_s: float | None = None, smooth_s: float | None = None):
     return delays, amps
 
 
-def shaped(f, duration_s: float, period_s: float | None, smooth_s: float | None = None):
+SHAPE_AXES = {"xyz": (0, 1, 2), "xy": (0, 1)}
+
+
+def shaped(f, duration_s: float, period_s: float | None, smooth_s: float | None = None,
+           axes: str = "xyz"):
     """``f`` convolved with the ZV shaper for ``period_s`` and a moving average over
-    ``smooth_s`` (None or 0: left out). Each shaped point is a weighted average of path points,
-    so speeds and accelerations never exceed the unshaped path's; the motion takes half a period
-    plus ``smooth_s`` longer."""
+    ``smooth_s`` (None or 0: left out), on the base-frame ``axes`` (``SHAPE_AXES``). Each shaped
+    coordinate is a weighted average of the path's, so no axis's speed or acceleration exceeds
+    the unshaped path's; the motion takes half a period plus ``smooth_s`` longer.
+
+    ``axes="xy"`` shapes only the horizontal motion, which is what swings a hanging load (a crane
+    shapes its trolley, not its hoist): the height keeps the unshaped timing, so the load rises
+    first and goes sideways later, never lower at a given horizontal distance than the path
+    itself. The three axes' speeds then peak at different times, so the TCP's speed may reach
+    the vector sum: ``plan_move`` checks it."""
     if not period_s and not smooth_s:
         return duration_s, f
+    if axes not in SHAPE_AXES:
+        raise ValueError(f"shaped axes={axes!r}: use one of {', '.join(SHAPE_AXES)}")
     delays, amps = shaper(period_s, smooth_s)
+    keep = [i for i in range(3) if i not in SHAPE_AXES[axes]]
 
     def g(t):
         t = np.atleast_1d(np.asarray(t, dtype=np.float64))
-        return sum(a * f(t - d) for d, a in zip(delays, amps))
+        out = sum(a * f(t - d) for d, a in zip(delays, amps))
+        if keep:
+            out[:, keep] = f(t)[:, keep]
+        return out
 
     return duration_s + float(delays.max()), g
 
@@ -230,12 +246,13 @@ class TimedMove:
 
 def plan_move(waypoints_m, limits: MotionLimits, blend_m=0.0, swing_period_s: float | None = None,
               q_seed=Q_SEED, smooth_s: float | None = None, margin: float = 0.9, tries: int = 4,
-              step_m: float = 0.01, check_dt_s: float = 0.02) -> TimedMove:
-    """A blended, time-optimal, optionally swing-shaped and jerk-limited (``smooth_s``) move
-    through ``waypoints_m``, checked in joint space: planned at ``margin`` of the limits on a path
-    sampled every ``step_m``, sampled every ``check_dt_s``, solved for the joint angles and, if a
-    finite-difference speed or acceleration still exceeds a limit (between toppra's grid points),
-    planned again slower until it does not."""
+              step_m: float = 0.01, check_dt_s: float = 0.02, shape_axes: str = "xyz") -> TimedMove:
+    """A blended, time-optimal, optionally swing-shaped (on ``shape_axes``, see ``shaped``) and
+    jerk-limited (``smooth_s``) move through ``waypoints_m``, checked in joint space: planned at
+    ``margin`` of the limits on a path sampled every ``step_m``, sampled every ``check_dt_s``,
+    solved for the joint angles and, if a finite-difference joint speed or acceleration or the
+    TCP's speed still exceeds a limit (between toppra's grid points, or where partial shaping
+    adds the axes' speeds up), planned again slower until it does not."""
     pts = blended_path(waypoints_m, blend_m, step_m)
     if len(pts) < 2:
         p = np.asarray(waypoints_m, dtype=np.float64).reshape(-1, 3)[-1]
@@ -245,11 +262,14 @@ def plan_move(waypoints_m, limits: MotionLimits, blend_m=0.0, swing_period_s: fl
     for _ in range(tries):
         lim = dataclasses.replace(limits, speed_scale=limits.speed_scale * scale)
         duration, f = time_optimal(pts, lim, q_seed)
-        duration, f = shaped(f, duration, swing_period_s, smooth_s)
+        duration, f = shaped(f, duration, swing_period_s, smooth_s, shape_axes)
         t = np.linspace(0.0, duration, max(3, int(np.ceil(duration / check_dt_s)) + 1))
-        chk = check_joint_limits(t, f(t), limits, q_seed)
+        p = f(t)
+        chk = check_joint_limits(t, p, limits, q_seed)
+        tcp_speed = float(np.linalg.norm(np.gradient(p, t, axis=0), axis=1).max())
         over = max(chk.max_speed_frac / limits.speed_scale,
-                   np.sqrt(chk.max_accel_frac) / limits.speed_scale)
+                   np.sqrt(chk.max_accel_frac) / limits.speed_scale,
+                   tcp_speed / (limits.tcp_speed_mps * limits.speed_scale))
         if over <= 1.0 + 1e-6:
             return TimedMove(duration, f, pts, chk.q_end)
         scale *= 0.97 / over
