@@ -246,6 +246,9 @@ class RehangConfig:
     blend_m: float = 0.15  # timed: corner blend at the transfer corner
     entry_speed_mps: float = 0.25  # timed: the slide into the slots and the set-down (not scaled) ...
     entry_accel_mps2: float = 0.3  # ... gently, so the arm does not overrun into the shackle bar
+    # timed: the slide's acceleration from rest in front of the slots (None: entry_accel_mps2);
+    # entry_accel_mps2 stays its braking into them, where the gripper stops near the shackle bar
+    entry_start_accel_mps2: float | None = None
     tcp_speed_mps: float = 1.0  # timed: TCP speed limit (the UR10e's is about 1 m/s)
     tcp_accel_mps2: float = 2.0  # timed: per base axis
     joint_accel_rad_s2: float = 4.0  # timed: every joint (speeds: the UR10e's published limits)
@@ -285,6 +288,9 @@ class RehangConfig:
         if not 0 < self.plan_margin <= 1:
             raise ValueError(f"rehang plan_margin={self.plan_margin}: use (0, 1], the fraction of the "
                              "limits a move is planned at")
+        if self.entry_start_accel_mps2 is not None and not self.entry_start_accel_mps2 > 0:
+            raise ValueError(f"rehang entry_start_accel_mps2={self.entry_start_accel_mps2}: must be "
+                             "positive (or null: entry_accel_mps2)")
         if self.clear_z_m is not None and not self.clear_z_m > 0:
             raise ValueError(f"rehang clear_z_m={self.clear_z_m}: use a height above the table "
                              "(> 0 m) or null (straight up to transfer_z_m)")
@@ -364,7 +370,7 @@ class RehangTrajectory:
 
     def _plan_timed(self):
         """Dense (10 ms) samples of the timed profile: (times, positions, jaws, waypoint times)."""
-        from diffusion_policy.control.trajectory import MotionLimits, plan_move
+        from diffusion_policy.control.trajectory import MotionLimits, plan_move, straight_move
         from diffusion_policy.control.ur10e_kinematics import JOINT_SPEED_LIMITS_RAD_S
 
         cfg, w = self.config, self.waypoints[:, :3]
@@ -380,7 +386,10 @@ class RehangTrajectory:
         main = plan_move(np.concatenate([self.grasp_pos[None], w[:3]]), lim, [0.0, cfg.blend_m],
                          cfg.swing_period_s, smooth_s=cfg.smooth_s, margin=m,
                          shape_axes=cfg.swing_axes)
-        entry = plan_move(w[2:4], slow, q_seed=main.q_end, margin=m)
+        if cfg.entry_start_accel_mps2 is None:
+            entry = plan_move(w[2:4], slow, q_seed=main.q_end, margin=m)
+        else:
+            entry = straight_move(w[2], w[3], slow, cfg.entry_start_accel_mps2, main.q_end, m)
         hook = plan_move(w[3:5], slow, q_seed=entry.q_end, margin=m)
         withdraw = plan_move(w[5:7], lim, q_seed=hook.q_end, margin=m)
         dt = 0.01

@@ -275,3 +275,46 @@ def plan_move(waypoints_m, limits: MotionLimits, blend_m=0.0, swing_period_s: fl
         scale *= 0.97 / over
     raise RuntimeError(f"rehang move through {np.round(waypoints_m, 3).tolist()} still exceeds the "
                        f"UR10e limits after {tries} plans; lower the speed")
+
+
+def straight_move(a_m, b_m, limits: MotionLimits, start_accel_mps2: float, q_seed=Q_SEED,
+                  margin: float = 0.9, tries: int = 4, check_dt_s: float = 0.01) -> TimedMove:
+    """A rest-to-rest straight move from ``a_m`` to ``b_m`` at ``limits.tcp_speed_mps``, that
+    speeds up at ``start_accel_mps2`` and brakes at ``limits.tcp_accel_mps2`` (both times the
+    scale squared), so a slide that must stop gently can still leave briskly. Planned at
+    ``margin`` of the limits and checked in joint space as ``plan_move`` is."""
+    a = np.asarray(a_m, dtype=np.float64).reshape(3)
+    b = np.asarray(b_m, dtype=np.float64).reshape(3)
+    if not start_accel_mps2 > 0:
+        raise ValueError(f"straight_move start_accel_mps2={start_accel_mps2}: must be positive")
+    d = float(np.linalg.norm(b - a))
+    if d < 1e-9:
+        return TimedMove(0.0, lambda t: np.tile(b, (len(np.atleast_1d(t)), 1)), np.stack([a, b]),
+                         np.asarray(q_seed, dtype=np.float64))
+    u = (b - a) / d
+    scale = margin
+    for _ in range(tries):
+        k = limits.speed_scale * scale
+        v, a1, a2 = limits.tcp_speed_mps * k, start_accel_mps2 * k * k, limits.tcp_accel_mps2 * k * k
+        vp = min(v, float(np.sqrt(2.0 * d * a1 * a2 / (a1 + a2))))
+        t1, t3 = vp / a1, vp / a2
+        t2 = (d - 0.5 * vp * (t1 + t3)) / vp
+        duration = t1 + t2 + t3
+
+        def f(t, vp=vp, a1=a1, a2=a2, t1=t1, t2=t2, duration=duration):
+            t = np.clip(np.atleast_1d(np.asarray(t, dtype=np.float64)), 0.0, duration)
+            s = np.where(t < t1, 0.5 * a1 * t * t,
+                         np.where(t < t1 + t2, 0.5 * a1 * t1 * t1 + vp * (t - t1),
+                                  d - 0.5 * a2 * (duration - t) ** 2))
+            return a + np.minimum(s, d)[:, None] * u
+
+        t = np.linspace(0.0, duration, max(3, int(np.ceil(duration / check_dt_s)) + 1))
+        chk = check_joint_limits(t, f(t), limits, q_seed)
+        over = max(chk.max_speed_frac / limits.speed_scale,
+                   np.sqrt(chk.max_accel_frac) / limits.speed_scale)
+        if over <= 1.0 + 1e-6:
+            return TimedMove(duration, f, np.stack([a, b]), chk.q_end)
+        scale *= 0.97 / over
+    raise RuntimeError(f"straight move {np.round(a, 3).tolist()} -> {np.round(b, 3).tolist()} still "
+                       f"exceeds the UR10e limits after {tries} plans; lower the speed")
+
