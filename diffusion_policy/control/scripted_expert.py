@@ -73,8 +73,11 @@ class ExpertParams:
     # own reaction after the shift. "flowing" joins them as a practised operator does: the
     # reaction runs while the arm settles on the leg (a valve still fires only with its jaw
     # aligned), the shift starts with the right valve, the left valve fires as the shift arrives.
-    # (Starting the descent before the approach settles was tried: the pads then hit the table.)
+    # "brisk" is "flowing" whose descent also starts as the approach's target arrives above the
+    # spot, while the arm is still on its way (tried before the touchdown cap existed, the pads then
+    # hit the table: use it with touchdown_speed_mps)
     react_while_settling: bool = False
+    descend_while_settling: bool = False
     shift_reaction: bool = True  # a reaction between the right valve and the shift
     second_reaction: bool = True  # a reaction between the shift's arrival and the left valve
     # grasp height (GRASP_HEIGHTS): both jaws close at one height, the TCP's, and the two hocks
@@ -90,6 +93,7 @@ class ExpertParams:
 PACES = {"operator": {},
          "flowing": dict(react_while_settling=True, vent_steps=0,
                          shift_reaction=False, second_reaction=False)}
+PACES["brisk"] = dict(PACES["flowing"], descend_while_settling=True)
 # the TCP's grasp height from the two hocks' heights (before ExpertParams.grasp_dz_m)
 GRASP_HEIGHTS = {"higher_hock": max, "lower_hock": min}
 
@@ -131,7 +135,9 @@ def add_expert_args(parser) -> None:
     parser.add_argument("--expert-pace", choices=sorted(PACES), default=None,
                         help="how the scripted expert joins its phases (default: its own, "
                              "operator, as in cell v2's demos; flowing: it reacts while the arm "
-                             "settles and fires the two valves without waits between them)")
+                             "settles and fires the two valves without waits between them; "
+                             "brisk: flowing, and it descends while the arm is still arriving "
+                             "above the legs)")
     parser.add_argument("--expert-grasp-height", choices=sorted(GRASP_HEIGHTS), default=None,
                         help="where the expert's jaws close (default: its own, higher_hock, as "
                              "in cell v2's demos; lower_hock: at the lower hock, so neither hock "
@@ -301,7 +307,8 @@ class ScriptedExpert:
         goal = self.start + (geo.above - self.start) * (3 * s * s - 2 * s ** 3)  # smooth start/stop
         goal[1] += self.p.bow_m * np.sin(np.pi * s)  # hand paths bow a little
         self._move_to(goal, 1.0)
-        if s >= 1.0 and np.linalg.norm(eef - geo.above) < self.p.above_reached_m:
+        where = self.target if self.p.descend_while_settling else eef
+        if s >= 1.0 and np.linalg.norm(where - geo.above) < self.p.above_reached_m:
             self.phase = "descend"
 
     def _descend(self, geo: _Geometry, eef: np.ndarray) -> None:
