@@ -196,3 +196,27 @@ def test_the_pad_clearance_keeps_the_pads_off_the_table_and_only_raises_low_gras
     assert z == pytest.approx(0.022 + dz, abs=2e-3)  # a high hock: unchanged
     with pytest.raises(ValueError, match="pad_clearance_m"):
         ScriptedExpert(pad_clearance_m=-0.001)
+
+
+def test_the_brisk_pace_descends_as_the_approach_target_arrives():
+    """``brisk``: the descent starts the step the approach's target reaches the spot above the
+    legs, with the arm still on its way; ``flowing`` waits for the arm to be within 1 cm."""
+    above_z = None
+    phases = {}
+    for pace in ("flowing", "brisk"):
+        agent = ScriptedExpert("expert", seed=1, pace=pace)
+        agent.p.pause_prob = 0.0
+        first = np.array([0.7, 0.0, 0.02])
+        legs_z = first[2] - agent.p.grasp_dz_m
+        obs = {"robot_eef_pos": np.array([0.7, 0.07, 0.3]),
+               "oracle_right_leg_pos": np.array([first[0], first[1] - 0.07, legs_z]),
+               "oracle_left_leg_pos": np.array([first[0], first[1] + 0.07, legs_z])}
+        agent.act(obs)  # first view: the approach starts from here
+        above_z = agent.p.approach_z_m
+        agent.progress = 1.0  # its target has arrived above the spot ...
+        agent.target = np.array([0.7, 0.0, above_z])
+        obs["robot_eef_pos"] = np.array([0.7, 0.07, above_z + 0.03])  # ... the arm 3 cm short
+        agent.act(obs)
+        phases[pace] = agent.phase
+    assert phases == {"flowing": "approach", "brisk": "descend"}
+    assert above_z is not None

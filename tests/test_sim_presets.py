@@ -42,14 +42,14 @@ def test_the_fast_preset_expands_to_its_cell_and_expert_and_flags_win():
     cell = dotlist_overrides(args.cell)
     assert cell == load_preset("fast")["cell"]
     assert cell["rehang"]["profile"] == "timed" and cell["supply_pressure_mpa"] == 0.6
-    assert expert_kwargs(args) == {"speed_scale": 4.0, "pace": "flowing", "grasp_height": "lower_hock",
+    assert expert_kwargs(args) == {"speed_scale": 4.0, "pace": "brisk", "grasp_height": "lower_hock",
                                    "touchdown_speed_mps": 0.1, "pad_clearance_m": 0.002}
     args = _parse(["--preset", "fast", "--cell", "supply_pressure_mpa=0.4", "--expert-speed", "2",
                    "--expert-grasp-height", "higher_hock"])
     cell = dotlist_overrides(args.cell)
     assert cell["supply_pressure_mpa"] == 0.4 and cell["osc_kp"] == 1000.0
     kw = expert_kwargs(args)
-    assert kw["speed_scale"] == 2.0 and kw["grasp_height"] == "higher_hock" and kw["pace"] == "flowing"
+    assert kw["speed_scale"] == 2.0 and kw["grasp_height"] == "higher_hock" and kw["pace"] == "brisk"
     # without --preset nothing changes: v2's expert and cell
     args = _parse([])
     assert args.cell == [] and expert_kwargs(args) == {}

@@ -62,31 +62,33 @@ def test_a_timed_move_is_rest_to_rest_within_the_tcp_and_joint_limits():
     assert move.duration_s < 0.5 * sum(np.linalg.norm(np.diff(w, axis=0), axis=1)) / 0.25
 
 
+def residual_swing(g, d, period, axis=0):
+    """The largest swing angle (arbitrary units) after time ``d`` of a linear pendulum of
+    ``period`` hung from the path ``g`` and driven by its ``axis`` acceleration."""
+    w_n = 2 * np.pi / period
+    dt = 0.001
+    t = np.arange(0.0, d + 3 * period, dt)
+    x = g(t)[:, axis]
+    acc = np.gradient(np.gradient(x, dt), dt)
+    th, om, out = 0.0, 0.0, []
+    for a in acc:  # th'' = -w^2 th - a / L (small angles; L folded into the units)
+        om += (-w_n ** 2 * th - a) * dt
+        th += om * dt
+        out.append(th)
+    out = np.array(out)
+    return np.abs(out[t > d]).max(), np.abs(out).max()
+
+
 def test_the_zero_vibration_shaper_leaves_a_pendulum_at_rest_and_never_adds_speed():
     """A linear pendulum (the hanging carcass) hung from the TCP: its swing after the move is
     nearly gone when the move is shaped for its period, not when it is not."""
     period = 0.9
-    w_n = 2 * np.pi / period
     lim = T.MotionLimits()
     pts = T.blended_path(np.array([[0.8, 0.0, 0.6], [0.45, -0.45, 0.6]]), 0.0, 0.01)
     duration, f = T.time_optimal(pts, lim)
-
-    def residual_swing(g, d):
-        dt = 0.001
-        t = np.arange(0.0, d + 3 * period, dt)
-        x = g(t)[:, 0]
-        acc = np.gradient(np.gradient(x, dt), dt)
-        th, om, out = 0.0, 0.0, []
-        for a in acc:  # th'' = -w^2 th - a / L (small angles; L folded into the units)
-            om += (-w_n ** 2 * th - a) * dt
-            th += om * dt
-            out.append(th)
-        out = np.array(out)
-        return np.abs(out[t > d]).max(), np.abs(out).max()
-
-    plain, _ = residual_swing(f, duration)
+    plain, _ = residual_swing(f, duration, period)
     d2, g = T.shaped(f, duration, period)
-    shaped_res, _ = residual_swing(g, d2)
+    shaped_res, _ = residual_swing(g, d2, period)
     assert d2 == pytest.approx(duration + period / 2)
     assert shaped_res < 0.1 * plain
     t = np.arange(0.0, d2, 0.005)
@@ -192,3 +194,119 @@ def test_smoothing_limits_the_jerk_and_composes_with_the_swing_shaper():
     assert j1 < 0.2 * j0
     with pytest.raises(ValueError, match="smooth_s"):
         RehangConfig(profile="timed", smooth_s=-0.1)
+
+
+def test_shaping_only_the_horizontal_motion_stops_the_swing_and_lifts_the_bird_first():
+    """``axes="xy"`` (a crane shapes its trolley, not its hoist): the height keeps the unshaped
+    timing, x and y are the fully shaped ones, the swing still stops with the move, and at every
+    distance sideways the TCP is at least as high as with all three axes shaped."""
+    period = 0.9
+    lim = T.MotionLimits()
+    w = np.array([[0.56, 0.0, 0.02], [0.56, 0.0, 0.6], [0.47, -0.45, 0.755]])
+    duration, f = T.time_optimal(T.blended_path(w, [0.3], 0.01), lim)
+    d3, g3 = T.shaped(f, duration, period)
+    dxy, gxy = T.shaped(f, duration, period, axes="xy")
+    assert dxy == pytest.approx(d3)
+    t = np.arange(0.0, dxy, 0.005)
+    p3, pxy = g3(t), gxy(t)
+    assert np.allclose(pxy[:, :2], p3[:, :2]) and np.allclose(pxy[:, 2], f(t)[:, 2])
+    for axis in (0, 1):
+        assert residual_swing(gxy, dxy, period, axis)[0] < 0.1 * residual_swing(f, duration, period,
+                                                                                axis)[0]
+    side = lambda p: np.linalg.norm(p[:, :2] - w[0, :2], axis=1)
+    for r in (0.01, 0.03, 0.1, 0.3):  # lowest point at least r sideways
+        assert pxy[side(pxy) >= r, 2].min() >= p3[side(p3) >= r, 2].min() - 1e-9
+    assert pxy[side(pxy) >= 0.01, 2].min() > p3[side(p3) >= 0.01, 2].min() + 0.1  # clearly higher
+    with pytest.raises(ValueError, match="axes"):
+        T.shaped(f, duration, period, axes="z")
+
+
+def test_plan_move_re_plans_a_shaped_path_that_is_faster_than_the_tcp_limit(monkeypatch):
+    """Shaping x and y but not z lets the axes' speeds peak at different times, so the shaped
+    path's TCP speed is no longer bounded by the plan's: the planner checks it. Here a shaper that
+    plays the path 25 % faster (joint accelerations still well inside) must be caught and the move
+    re-planned slower."""
+    real = T.shaped
+
+    def hurried(f, d, *a, **k):
+        d2, g = real(f, d, *a, **k)
+        return d2 / 1.25, lambda t: g(np.asarray(t, dtype=np.float64) * 1.25)
+
+    lim = T.MotionLimits(tcp_speed_mps=0.5, tcp_accel_mps2=0.3)
+    w = np.array([[0.8, 0.0, 0.6], [0.45, -0.45, 0.6]])
+    honest = T.plan_move(w, lim, margin=1.0)
+    monkeypatch.setattr(T, "shaped", hurried)
+    move = T.plan_move(w, lim, margin=1.0)
+    t = np.linspace(0.0, move.duration_s, 2000)
+    v = np.linalg.norm(np.gradient(move.at(t), t, axis=0), axis=1)
+    assert v.max() <= 0.5 * 1.01
+    assert move.duration_s > honest.duration_s / 1.25 + 0.05  # re-planned: not the first plan hurried
+
+
+def test_a_straight_move_leaves_briskly_and_brakes_at_its_own_limit():
+    """``straight_move``: with the start's acceleration equal to the braking one it is the plain
+    rest-to-rest trapezoid (``trapezoid_duration``); a brisker start is sooner and brakes no
+    harder; it ends on its target, at rest, within the joint limits."""
+    from diffusion_policy.action import trapezoid_duration
+
+    a, b = np.array([0.47, -0.45, 0.755]), np.array([0.35, -0.45, 0.755])
+    lim = T.MotionLimits(0.5, 0.8)
+    same = T.straight_move(a, b, lim, 0.8, margin=1.0)
+    assert same.duration_s == pytest.approx(trapezoid_duration(0.12, 0.5, 0.8), rel=1e-9)
+    brisk = T.straight_move(a, b, lim, 1.6, margin=1.0)
+    assert brisk.duration_s < same.duration_s - 0.08
+    dt = 0.001
+    t = np.arange(0.0, brisk.duration_s + dt / 2, dt)
+    p = brisk.at(t)
+    assert np.allclose(p[0], a) and np.allclose(p[-1], b, atol=1e-9)
+    x = p[:, 0]
+    v = np.gradient(x, dt)
+    acc = np.gradient(v, dt)
+    assert np.abs(v).max() <= 0.5 + 1e-6 and abs(v[-1]) < 0.01
+    assert acc[5:len(t) // 3].min() == pytest.approx(-1.6, rel=0.02)  # leaves at 1.6 m/s^2 (-x)
+    assert acc[-len(t) // 3:-5].max() == pytest.approx(0.8, rel=0.02)  # brakes at 0.8
+    assert acc[:-5].max() <= 0.8 * 1.02
+    assert T.check_joint_limits(t[::10], p[::10], T.MotionLimits()).within
+    planned = T.straight_move(a, b, lim, 1.6)  # at the default 90 % margin: a little later
+    assert planned.duration_s > brisk.duration_s
+    with pytest.raises(ValueError, match="start_accel"):
+        T.straight_move(a, b, lim, 0.0)
+
+
+def test_the_bird_is_off_the_table_before_the_rehang_goes_sideways():
+    """``clear_z_m``: straight up to that height, then one diagonal on to the shackle. With the
+    fast preset's rehang, wherever the TCP is more than 2 cm sideways of the grasp it is above
+    0.52 m, so the largest bird (0.47 m from the hocks to the body's end, heldout_1) hangs clear
+    of the table; and it reaches the shackle sooner than rising to the transfer height first."""
+    import dataclasses
+
+    from diffusion_policy.env.sim.cell import SimCellConfig
+    from diffusion_policy.env.sim.presets import load_preset
+
+    cfg = SimCellConfig.from_dict(load_preset("fast")["cell"]).rehang_config()
+    assert cfg.clear_z_m is not None and cfg.swing_axes == "xy"
+    for grasp in (np.array([0.56, -0.02, 0.016]), np.array([0.66, 0.1, 0.02]),
+                  np.array([0.5, -0.12, 0.02])):
+        traj = RehangTrajectory(grasp, cfg)
+        retreat = traj.waypoints[list(traj.names).index("retreat"), :3]
+        assert np.allclose(retreat, [grasp[0], grasp[1], cfg.clear_z_m])
+        hook = list(traj.names).index("hook")
+        t = np.arange(0.0, traj.waypoint_times_s[hook], 0.005)
+        p = traj.at(t)[:, :3]
+        side = np.linalg.norm(p[:, :2] - grasp[:2], axis=1)
+        assert p[side > 0.02, 2].min() > 0.52, grasp
+        v = np.linalg.norm(np.gradient(p, t, axis=0), axis=1)
+        assert v.max() <= cfg.tcp_speed_mps * 1.01
+        upright = RehangTrajectory(grasp, dataclasses.replace(cfg, clear_z_m=None))
+        assert np.allclose(upright.waypoints[1, :3], [grasp[0], grasp[1], cfg.transfer_z_m])
+        assert traj.waypoint_times_s[hook] < upright.waypoint_times_s[hook] - 0.1
+
+
+def test_bad_clear_height_swing_axes_and_slide_start_are_refused():
+    with pytest.raises(ValueError, match="clear_z_m"):
+        RehangConfig(profile="timed", clear_z_m=0.0)
+    with pytest.raises(ValueError, match="swing_axes"):
+        RehangConfig(profile="timed", swing_axes="z")
+    with pytest.raises(ValueError, match="entry_start_accel_mps2"):
+        RehangConfig(profile="timed", entry_start_accel_mps2=-1.0)
+

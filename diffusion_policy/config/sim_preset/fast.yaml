@@ -1,8 +1,8 @@
 description: >-
   The fast cell (opt-in, on cell v2's physics and seeds): the arm's servo stiffened, the jaws'
-  regulator at plant air, the timed full-speed rehang with a quicker slide into the shackle, and a
-  4x flowing expert that centres its pads on the lower hock, keeps them off the table and sets
-  them down gently.
+  regulator at plant air, the timed full-speed rehang rising diagonally once the bird is off the
+  table with a quicker slide into the shackle, and a 4x brisk expert that centres its pads on the
+  lower hock, keeps them off the table and sets them down gently.
   Measured in docs/results/fast_preset_v2_amd_epyc_zen1_avx2/.
 cell:
   osc_kp: 1000.0              # the OSC's stiffest (robosuite's kp limit): settles on a target in ~0.1 s, not ~0.3 s
@@ -15,14 +15,18 @@ cell:
   rehang:
     profile: timed            # one blended, time-optimal move under the UR10e's limits
     speed_scale: 1.0          # the limits themselves: 1 m/s TCP, 2 m/s^2 per axis
-    swing_period_s: 0.9       # zero-vibration shaping against the hanging bird's swing
+    swing_period_s: 0.9       # zero-vibration shaping against the hanging bird's swing ...
+    swing_axes: xy            # ... of its horizontal motion only: the rise keeps its own timing
+    clear_z_m: 0.6            # straight up to here (the largest bird, 0.47 m long, 13 cm off the table), then one diagonal
+    blend_m: 0.3              # the corner there
     entry_speed_mps: 0.5      # the slide into the slots (cell v2: 0.25 m/s, 0.3 m/s^2)
-    entry_accel_mps2: 0.8      # 1.0 grazed the shackle bar (2 mm from the gripper at the hook) in 2 of 90 dev birds
-    hook_dwell_s: 0.1
+    entry_accel_mps2: 0.8      # its braking: 1.0 grazed the shackle bar (2 mm from the gripper at the hook) in 2 of 90 dev birds
+    entry_start_accel_mps2: 1.6  # its start, from rest in front of the slots
+    hook_dwell_s: 0.0         # none measured as needed (dev screens): the release follows the set-down
     plan_margin: 0.95         # planned at 95 % of the limits (cell v2: 90 %), then checked at 100 %
 expert:
   speed: 4.0
-  pace: flowing
+  pace: brisk
   grasp_height: lower_hock
   touchdown_speed_mps: 0.1    # the descent's last 15 mm
   pad_clearance_m: 0.002      # the pads' lower edges at least 2 mm above the table
