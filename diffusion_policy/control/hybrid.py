@@ -195,10 +195,16 @@ class HybridController:
         if native is not None:  # e.g. the real UR as one blended moveL path
             native(grasp_pos, self.rehang_cfg)
             return
-        times, actions = RehangTrajectory(grasp_pos, self.rehang_cfg).sample(dt)
+        play = getattr(cell, "exec_path", None)  # a cell that plays checked paths as such
+        if video is None and play is not None:  # (the real cell: at their own speed, finely)
+            times, actions = RehangTrajectory(grasp_pos, self.rehang_cfg).sample(
+                float(getattr(cell, "path_dt_s", dt)))
+        else:
+            play = cell.exec_actions
+            times, actions = RehangTrajectory(grasp_pos, self.rehang_cfg).sample(dt)
         t0 = cell.now()
         if video is None:
-            cell.exec_actions(actions, t0 + times)
+            play(actions, t0 + times)
             cell.wait_until(t0 + times[-1])
         else:
             for k, (t, a) in enumerate(zip(t0 + times, actions)):

@@ -62,6 +62,7 @@ class RealCellConfig:
     home_speed_mps: float = 0.1
     rehang: dict = field(default_factory=dict)  # RehangConfig fields (real shackle position)
     lead_s: float = 0.25  # targets are handed to the controller this long before their time
+    path_dt_s: float = 0.02  # a checked path (the rehang, exec_path) is sampled this finely
     feeder_period_s: float = 0.01
     ready_timeout_s: float = 5.0  # reset waits this long at most for every camera to stream again
 
@@ -72,6 +73,9 @@ class RealCellConfig:
             raise ValueError(f"cell.robot={cfg.robot!r}: use real or sim")
         if cfg.n_obs_steps < 1 or not 1 <= cfg.control_hz <= 100:
             raise ValueError("cell.n_obs_steps must be >= 1 and cell.control_hz in [1, 100]")
+        if not 0.004 <= cfg.path_dt_s <= 1.0 / cfg.control_hz:
+            raise ValueError(f"cell.path_dt_s={cfg.path_dt_s}: use a sample period between the "
+                             f"servo's 4 ms and the control period ({1.0 / cfg.control_hz:g} s)")
         keys = [c["key"] if isinstance(c, dict) else c for c in cfg.cameras]
         bad = [k for k in keys if k not in RGB_KEYS]
         if bad:
@@ -93,29 +97,34 @@ class TrialAborted(RuntimeError):
 
 
 class _Schedule:
-    """Timestamped targets waiting for the feeder (sorted by time)."""
+    """Timestamped targets waiting for the feeder (sorted by time), each marked whether it is a
+    sample of a checked path (``RealCell.exec_path``)."""
 
     def __init__(self):
         self.times = np.zeros(0)
         self.actions = np.zeros((0, 5))
+        self.path = np.zeros(0, dtype=bool)
         self.lock = threading.Lock()
 
-    def add(self, actions, times):
+    def add(self, actions, times, path: bool = False):
         with self.lock:
-            t = np.concatenate([self.times[self.times < times[0]], times])
-            a = np.concatenate([self.actions[self.times < times[0]], actions])
-            self.times, self.actions = t, a
+            keep = self.times < times[0]
+            self.times = np.concatenate([self.times[keep], times])
+            self.actions = np.concatenate([self.actions[keep], actions])
+            self.path = np.concatenate([self.path[keep], np.full(len(times), bool(path))])
 
     def pop_until(self, t_s: float):
+        """``(times, actions, path flags)`` due by ``t_s``."""
         with self.lock:
             n = int(np.searchsorted(self.times, t_s, side="right"))
-            out = self.times[:n], self.actions[:n]
-            self.times, self.actions = self.times[n:], self.actions[n:]
+            out = self.times[:n], self.actions[:n], self.path[:n]
+            self.times, self.actions, self.path = self.times[n:], self.actions[n:], self.path[n:]
             return out
 
     def clear(self):
         with self.lock:
             self.times, self.actions = np.zeros(0), np.zeros((0, 5))
+            self.path = np.zeros(0, dtype=bool)
 
     def __len__(self):
         return len(self.times)
@@ -247,12 +256,15 @@ class RealCell:
         while not self._stop.wait(self.cfg.feeder_period_s):
             now = now_s()
             try:
-                times, actions = self._schedule.pop_until(now + self.cfg.lead_s)
-                for t, a in zip(times, actions):
+                times, actions, path = self._schedule.pop_until(now + self.cfg.lead_s)
+                for t, a, on_path in zip(times, actions, path):
                     if t < now:  # its time has passed: executing it late would only lag
                         self._n_stale += 1
                         continue
-                    self.robot.schedule_waypoint(a[POS], t)
+                    if on_path:
+                        self.robot.schedule_path_waypoint(a[POS], t)
+                    else:
+                        self.robot.schedule_waypoint(a[POS], t)
                     self._n_sent += 1
                     while self._path_t and self._path_t[-1] >= t:
                         self._path_t.pop()
@@ -319,6 +331,22 @@ class RealCell:
 
     def exec_actions(self, actions: np.ndarray, timestamps: np.ndarray) -> None:
         """Schedule targets at ``now()``-clock times; replaces anything scheduled from the first on."""
+        self._exec(actions, timestamps, path=False)
+
+    @property
+    def path_dt_s(self) -> float:
+        """How finely a checked path handed to ``exec_path`` should be sampled (s)."""
+        return float(self.cfg.path_dt_s)
+
+    def exec_path(self, actions: np.ndarray, timestamps: np.ndarray) -> None:
+        """As ``exec_actions``, for the samples (every ``path_dt_s``) of a planned path already
+        checked against the UR10e's joint and TCP limits (the rehang): the controller plays them
+        at their own speed with only their knots smoothed (``ur10e.path_*``), where a policy's
+        targets stay under ``ur10e.max_speed_mps`` and its smoothing window. The next
+        ``exec_actions`` ends it."""
+        self._exec(actions, timestamps, path=True)
+
+    def _exec(self, actions, timestamps, path: bool) -> None:
         actions = np.asarray(actions, dtype=np.float64).reshape(-1, 5).copy()
         timestamps = np.asarray(timestamps, dtype=np.float64).reshape(-1)
         if len(actions) != len(timestamps):
@@ -327,7 +355,7 @@ class RealCell:
         fresh = timestamps >= now_s()
         self._n_stale += int(np.sum(~fresh))
         if fresh.any():
-            self._schedule.add(actions[fresh], timestamps[fresh])
+            self._schedule.add(actions[fresh], timestamps[fresh], path)
             self._commanded = actions[fresh][-1].copy()
 
     def get_obs(self, n_obs_steps: int | None = None) -> dict[str, np.ndarray]:

@@ -49,6 +49,7 @@ log = logging.getLogger("chicgrasp.ur10e")
 
 # command codes
 CMD_STOP, CMD_SCHEDULE, CMD_HOLD, CMD_RECOVER, CMD_KEEPALIVE, CMD_HOME = 0, 1, 2, 3, 4, 5
+CMD_SCHEDULE_PATH = 6  # a waypoint of a planned, limit-checked path (RobotConfig.path_*)
 # status bits published in the state ring
 STATUS_PROTECTIVE_STOP = 1 << 0
 STATUS_WATCHDOG_HOLD = 1 << 1
@@ -150,6 +151,14 @@ class RobotConfig:
     payload_kg: float = 4.0
     payload_cog_m: Sequence[float] = (0.0, 0.0, 0.08)
     blend_window_s: float | None = None  # path smoothing; None: 2 max_speed / max_accel
+    # A planned path whose every sample was checked against the UR10e's joint and TCP limits
+    # (the rehang, control/trajectory.py; ``schedule_path_waypoint``) is played under this
+    # envelope instead: its own speed, and only its sample knots smoothed, so that the arm neither
+    # trails it nor cuts its corners (a 0.4 s average cut the slide into the shackle's slots).
+    # Any ordinary target (a policy's, a teleoperator's) ends it: those keep the cap above.
+    path_max_speed_mps: float = 1.0  # the UR10e's TCP speed rating, the rehang planner's limit
+    path_max_accel_mps2: float = 4.0  # the planner's 2 m/s^2 per base axis, as a vector (3.5)
+    path_blend_window_s: float = 0.04  # two of the path's 20 ms samples; 0: none
     watchdog_timeout_s: float = 0.5
     rtde_watchdog_hz: float = 10.0  # robot-side: the UR stops the script if servo cycles stop (0: off)
     protective_stop_unlock_delay_s: float = 5.0
@@ -190,9 +199,11 @@ class RobotConfig:
         if len(self.tool_rotvec) != 3:
             raise ValueError("robot.tool_rotvec needs 3 values (a rotation vector, rad)")
         for name in ("max_speed_mps", "max_accel_mps2", "watchdog_timeout_s", "payload_kg",
-                     "max_rot_speed_rad_s"):
+                     "max_rot_speed_rad_s", "path_max_speed_mps", "path_max_accel_mps2"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"robot.{name} must be positive, got {getattr(self, name)}")
+        if self.path_blend_window_s < 0:
+            raise ValueError(f"robot.path_blend_window_s={self.path_blend_window_s}: use >= 0 s")
         WorkspaceBox(self.workspace_low_m, self.workspace_high_m)  # raises on a bad box
 
     @property
@@ -648,6 +659,8 @@ class ControlLoop:
         self.recover_requested_s: float | None = None
         self._homing = False
         self._logs = RateLimitedLog(log, cfg.log_interval_s)
+        self.path_until_s: float | None = None  # playing a checked path up to this waypoint time
+        self.n_path_waypoints = 0
         reading = backend.read()
         now = now_s()
         self.interp = WaypointInterpolator(now, reading.tcp_pose[:3])
@@ -686,8 +699,25 @@ class ControlLoop:
         else:
             self.status &= ~STATUS_NEEDS_HOME
 
+    @property
+    def window_s(self) -> float:
+        """The servo path's smoothing window now: a checked path's, else the targets' own."""
+        return self.cfg.path_blend_window_s if self.path_until_s is not None else self.cfg.blend_s
+
+    def _path_mode(self, on: bool, until_s: float = 0.0) -> None:
+        """Enter (or extend) the checked-path envelope, or leave it for the ordinary one."""
+        cfg, lim = self.cfg, self.limiter
+        if on:
+            self.path_until_s = max(until_s, self.path_until_s or until_s)
+            lim.v_max, lim.a_max = cfg.path_max_speed_mps, cfg.path_max_accel_mps2
+        elif self.path_until_s is not None:
+            self.path_until_s = None
+            # the limiter brakes from the path's speed to the cap at max_accel: it never jumps
+            lim.v_max, lim.a_max = cfg.max_speed_mps, cfg.max_accel_mps2
+
     def _hold_here(self, now: float) -> None:
         """Stop as fast as the acceleration limit allows: hold at the braking point."""
+        self._path_mode(False)
         lim = self.limiter
         speed = float(np.linalg.norm(lim.vel))
         stop_at = lim.pos + lim.vel * (speed / (2.0 * lim.a_max))
@@ -697,6 +727,7 @@ class ControlLoop:
 
     def _resync_to(self, reading: RobotReading, now: float) -> None:
         """Path, limiter and commanded orientation restart from where the arm actually is."""
+        self._path_mode(False)
         pos = reading.tcp_pose[:3]
         self.limiter.reset(pos)
         self.interp = WaypointInterpolator(now, pos)
@@ -744,7 +775,7 @@ class ControlLoop:
                     self.recover_requested_s = now_s()
             elif code == CMD_HOME:
                 self._start_home(now)
-            elif code == CMD_SCHEDULE:
+            elif code in (CMD_SCHEDULE, CMD_SCHEDULE_PATH):
                 if not self.can_servo:
                     self.n_dropped_faulted += 1  # never queue motion behind a fault or homing
                     continue
@@ -760,10 +791,13 @@ class ControlLoop:
                     continue
                 # the target, not the servo output, is clamped: the path stays continuous
                 pos = self.box.clamp(pos)
+                path = code == CMD_SCHEDULE_PATH
+                self._path_mode(path, float(t))  # an ordinary target ends a checked path
+                self.n_path_waypoints += path
+                window = self.window_s
                 # the blend lags the path by half its window: plan that much earlier
-                t_plan = max(float(t) - 0.5 * self.cfg.blend_s, now + self.cfg.dt_s)
-                self.interp.schedule(pos, t_plan, now, self.cfg.max_speed_mps,
-                                     keep_past_s=self.cfg.blend_s)
+                t_plan = max(float(t) - 0.5 * window, now + self.cfg.dt_s)
+                self.interp.schedule(pos, t_plan, now, self.limiter.v_max, keep_past_s=window)
                 self.last_waypoint_t = float(t)
         return True
 
@@ -837,7 +871,10 @@ class ControlLoop:
                             self.cfg.watchdog_timeout_s)
                 self.status |= STATUS_WATCHDOG_HOLD
                 self._hold_here(now)
-        target = self.limiter.step(self.interp.smoothed(now, self.cfg.blend_s))
+        if (self.path_until_s is not None and now > self.path_until_s
+                and np.linalg.norm(self.limiter.vel) <= self.cfg.max_speed_mps):
+            self._path_mode(False)  # the path is played out: ordinary limits again
+        target = self.limiter.step(self.interp.smoothed(now, self.window_s))
         self.rotvec = rotate_toward(self.rotvec, self.tool_rotvec,
                                     self.cfg.max_rot_speed_rad_s * self.cfg.dt_s)
         try:
@@ -1059,6 +1096,12 @@ class UR10eController:
     def schedule_waypoint(self, pos_m, t_s: float) -> None:
         """Reach ``pos_m`` (base frame) at ``t_s`` on the monotonic clock (``clock.now_s()``)."""
         self._send(CMD_SCHEDULE, pos_m, t_s)
+
+    def schedule_path_waypoint(self, pos_m, t_s: float) -> None:
+        """As ``schedule_waypoint``, for one sample of a planned path already checked against
+        the UR10e's limits: played under ``path_max_speed_mps`` / ``path_max_accel_mps2`` with
+        ``path_blend_window_s``, until an ordinary waypoint or a hold ends it."""
+        self._send(CMD_SCHEDULE_PATH, pos_m, t_s)
 
     def hold(self) -> None:
         self._send(CMD_HOLD)
