@@ -138,3 +138,41 @@ def test_cell_reporting_success_with_a_failure_reason_is_an_error():
     with pytest.raises(RuntimeError, match=r"cell VerdictCell reported success=True with "
                                            r"failure_reason='dropped_in_transfer': a bug in the cell"):
         _grasp_episode(cell)
+
+
+class PathSpyCell(SpyCell):
+    """A cell that plays checked paths as such (as the real cell does): ``exec_path`` recorded
+    apart from ``exec_actions``."""
+
+    path_dt_s = 0.02
+
+    def reset(self, seed=None, exemplar=None, **options):
+        self.paths = []
+        return super().reset(seed=seed, exemplar=exemplar, **options)
+
+    def exec_path(self, actions, timestamps):
+        self.paths.append((np.array(actions, dtype=np.float64), np.array(timestamps, dtype=np.float64)))
+        KinematicFakeCell.exec_actions(self, actions, timestamps)
+
+
+def test_the_rehang_goes_to_a_cells_exec_path_sampled_at_its_path_period():
+    """A cell with ``exec_path`` gets the whole rehang there, sampled every ``path_dt_s`` (the real
+    cell's controller then plays it under the checked-path envelope); the pick's targets still go
+    to ``exec_actions``. A cell without it gets the rehang through ``exec_actions`` at its control
+    period, as before."""
+    agent = ChunkAgent(chunk(BOTH, BOTH, BOTH))
+    cfg = RehangConfig(profile="timed", swing_period_s=0.9)
+    cell = PathSpyCell()
+    r = HybridController(cell, rehang=cfg).run_episode(agent, seed=0)
+    assert r.stable_grasp and len(cell.paths) == 1
+    actions, ts = cell.paths[0]
+    expect_t, expect_a = RehangTrajectory(r.grasp_pos, cfg).sample(0.02)
+    assert np.allclose(np.diff(ts[:-1]), 0.02) and len(ts) == len(expect_t)
+    assert np.allclose(actions, expect_a)
+    assert sum(len(a) for a, _ in cell.calls) == 3  # the pick only
+    plain = SpyCell()
+    r2 = HybridController(plain, rehang=cfg).run_episode(ChunkAgent(chunk(BOTH, BOTH, BOTH)), seed=0)
+    rehang_calls = plain.calls[1:]
+    assert len(rehang_calls) == 1
+    assert np.allclose(np.diff(rehang_calls[0][1][:-1]), plain.control_dt_s)
+    assert r2.success == r.success

@@ -930,3 +930,93 @@ def test_demo_recording_flags_a_stopped_robot_program_holds_the_arm_and_r_recove
     assert any("ROBOT FAULT program_stopped" in t for t in status.shown)  # the on-screen line
     assert any(m.startswith("recovered") for m in status.said)
     assert np.ptp(rb.get_episode(1)["robot_eef_pos"][:, 1]) > 0.005  # teleop works again
+
+
+def _checked_l_path():
+    """A rest-to-rest L (0.2 m along -y, then 0.15 m along -x) at up to 0.8 m/s, timed by the
+    rehang's planner, sampled every 20 ms as the real cell hands a rehang over."""
+    from diffusion_policy.control.trajectory import MotionLimits, plan_move
+
+    corner = np.array([0.55, -0.2, 0.45])
+    move = plan_move(np.array([START, corner, [0.40, -0.2, 0.45]]), MotionLimits(0.8, 2.0))
+    t = np.arange(0.02, move.duration_s + 0.02, 0.02)
+    return t, move.at(t), corner, move.duration_s
+
+
+class ServoClock:
+    """The controller's clock advanced exactly one servo period per cycle, so that a timing test
+    measures the controller and not how busy the machine running it is."""
+
+    def __init__(self, monkeypatch):
+        from diffusion_policy.env.real import ur10e_controller
+
+        self.t = time.monotonic()
+        monkeypatch.setattr(ur10e_controller, "now_s", lambda: self.t)
+
+    def run(self, loop, n, cmds=None):
+        out = []
+        for i in range(n):
+            loop.cycle(cmds if (cmds is not None and i == 0) else KEEPALIVE)
+            out.append(loop.limiter.pos.copy())
+            self.t += loop.cfg.dt_s
+        return np.array(out)
+
+
+def test_a_checked_path_is_played_at_its_own_speed_and_keeps_its_corner(loop_factory, monkeypatch):
+    """The rehang's samples (``CMD_SCHEDULE_PATH``) are followed at the path's 0.8 m/s and pass
+    within millimetres of its corner, on time. The same samples as ordinary targets are held to
+    the 0.3 m/s cap and their 0.4 s smoothing window cuts the corner by centimetres (at the
+    shackle, into the slot's prongs). Played out, the ordinary cap is back."""
+    from diffusion_policy.env.real.ur10e_controller import CMD_SCHEDULE_PATH
+
+    t, pts, corner, duration = _checked_l_path()
+    runs = {}
+    for code in (CMD_SCHEDULE_PATH, CMD_SCHEDULE):
+        loop, robot = loop_factory()
+        clock = ServoClock(monkeypatch)
+        t0 = clock.t + 0.05
+        n = int((duration + 1.6) / 0.004)
+        path = clock.run(loop, n, _cmds(*[(code, p, t0 + ti) for p, ti in zip(pts, t)]))
+        speed = np.linalg.norm(np.diff(path, axis=0), axis=1) / loop.cfg.dt_s
+        arrived = int(np.argmax(np.linalg.norm(path - pts[-1], axis=1) < 2e-3))
+        runs[code] = dict(speed=speed.max(), corner=np.linalg.norm(path - corner, axis=1).min(),
+                          end=np.linalg.norm(path[-1] - pts[-1]), arrived_cycle=arrived)
+        assert not robot.protective_stopped
+        if code == CMD_SCHEDULE_PATH:
+            assert loop.n_path_waypoints == len(pts)
+            assert loop.path_until_s is None  # played out: the ordinary envelope again
+            assert loop.limiter.v_max == loop.cfg.max_speed_mps
+    path_run, plain = runs[CMD_SCHEDULE_PATH], runs[CMD_SCHEDULE]
+    own = (np.linalg.norm(np.diff(pts, axis=0), axis=1) / 0.02).max()  # the path's own peak
+    assert own > 0.5 and 0.95 * own < path_run["speed"] <= loop.cfg.path_max_speed_mps + 1e-9
+    assert plain["speed"] <= loop.cfg.max_speed_mps + 1e-9
+    assert path_run["corner"] < 0.005 < 0.02 < plain["corner"]
+    assert path_run["end"] < 1e-3
+    # cycles are 4 ms of servo time: the path arrives on its plan's time, the capped one later
+    assert path_run["arrived_cycle"] * 0.004 < duration + 0.05
+    assert plain["arrived_cycle"] > path_run["arrived_cycle"] + 0.1 / 0.004
+
+
+def test_an_ordinary_target_or_a_hold_ends_a_checked_path(loop_factory, monkeypatch):
+    """A policy's (or a teleoperator's) target arriving during a checked path, or a hold, puts the
+    ordinary cap back at once: the arm brakes to 0.3 m/s within the acceleration limit instead of
+    carrying the path's speed on."""
+    from diffusion_policy.env.real.ur10e_controller import CMD_SCHEDULE_PATH
+
+    t, pts, corner, duration = _checked_l_path()
+    for interrupt in ((CMD_SCHEDULE, [0.7, 0.2, 0.5]), (CMD_HOLD, [0, 0, 0])):
+        loop, _ = loop_factory()
+        clock = ServoClock(monkeypatch)
+        t0 = clock.t + 0.05
+        first = clock.run(loop, 100, _cmds(*[(CMD_SCHEDULE_PATH, p, t0 + ti)
+                                             for p, ti in zip(pts, t)]))
+        assert loop.path_until_s is not None
+        assert np.linalg.norm(first[-1] - first[-2]) / loop.cfg.dt_s > 0.4  # at the path's speed
+        code, pos = interrupt
+        after = clock.run(loop, 300, _cmds((code, pos, clock.t + 1.0)))
+        assert loop.path_until_s is None and loop.limiter.v_max == loop.cfg.max_speed_mps
+        speed = np.linalg.norm(np.diff(after, axis=0), axis=1) / loop.cfg.dt_s
+        brake = int(np.ceil(0.8 / (loop.cfg.max_accel_mps2 * loop.cfg.dt_s))) + 2
+        assert speed[brake:].max() <= loop.cfg.max_speed_mps + 1e-6, interrupt[0]
+    with pytest.raises(ValueError, match="path_blend_window_s"):
+        RobotConfig(path_blend_window_s=-0.1).validate()

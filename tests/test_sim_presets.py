@@ -68,6 +68,29 @@ def test_a_bad_preset_is_one_line_naming_the_file(tmp_path):
     bad.write_text("cel: {}\n")
     with pytest.raises(SystemExit, match="top-level keys"):
         load_preset(str(bad))
+    bad.write_text("real_cell: {ur10e: {max_speed_mps: -1}}\n")
+    with pytest.raises(SystemExit, match=r"p\.yaml: key 'real_cell'.*max_speed_mps"):
+        load_preset(str(bad))
+    bad.write_text("real_cell: {control_rate: 10}\n")
+    with pytest.raises(SystemExit, match=r"p\.yaml: key 'real_cell'.*control_rate"):
+        load_preset(str(bad))
+
+
+def test_a_presets_real_cell_settings_go_before_the_real_set_flags(tmp_path):
+    """``real_cell:`` is what the same cell asks of the real stack: ``cycle_time.py --real-cell``
+    takes it as ``--real-set`` items, and a ``--real-set`` flag given too wins."""
+    f = tmp_path / "p.yaml"
+    f.write_text("cell: {osc_kp: 1000}\nreal_cell: {ur10e: {max_speed_mps: 0.8, blend_window_s: 0.1}}\n")
+    p = argparse.ArgumentParser()
+    p.add_argument("--cell", action="append", default=[])
+    p.add_argument("--real-set", action="append", default=[])
+    add_expert_args(p)
+    add_preset_arg(p)
+    args = p.parse_args(["--preset", str(f), "--real-set", "ur10e.max_speed_mps=0.5"])
+    apply_preset(args)
+    assert dotlist_overrides(args.real_set) == {"ur10e": {"max_speed_mps": 0.5, "blend_window_s": 0.1}}
+    args = _parse(["--preset", str(f)])  # a command without --real-set is left as it was
+    assert not hasattr(args, "real_set")
 
 
 def test_the_speed_sweep_under_a_preset_keeps_each_points_speed_and_the_flags_on_top(monkeypatch, tmp_path):

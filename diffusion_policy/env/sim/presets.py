@@ -5,9 +5,11 @@ flags has one name that the demo generator and the cycle-time benchmarks share::
     python benchmarks/cycle_time.py --preset fast --seeds dev --n 30
     python -m diffusion_policy.scripts.generate_sim_demos --preset fast --n 50 --cameras none -o ...
 
-A preset file holds ``cell:`` (sim cell overrides, the keys ``--cell`` takes) and ``expert:``
+A preset file holds ``cell:`` (sim cell overrides, the keys ``--cell`` takes), ``expert:``
 (``speed``, ``pace``, ``grasp_height``, ``touchdown_speed_mps``, ``pad_clearance_m``: the
-``--expert-*`` flags). Flags
+``--expert-*`` flags) and optionally ``real_cell:`` (real cell config overrides, the keys
+``cycle_time.py --real-set`` takes and ``eval_real.py`` reads under ``cell.``: what the same
+cell asks of the real stack, e.g. the controller's envelope for a faster expert). Flags
 given on the command line win over the preset's. A preset changes no default: without it every
 command runs cell v2 as it was.
 """
@@ -43,10 +45,12 @@ def load_preset(name: str) -> dict:
         data = yaml.safe_load(path.read_text()) or {}
     except yaml.YAMLError as e:
         raise SystemExit(f"error: preset file {path}: not valid YAML ({e}); fix the file") from None
-    if not isinstance(data, dict) or set(data) - {"cell", "expert", "description"}:
+    if not isinstance(data, dict) or set(data) - {"cell", "expert", "real_cell", "description"}:
         raise SystemExit(f"error: preset file {path}: top-level keys must be among cell, expert, "
-                         f"description (got {sorted(data) if isinstance(data, dict) else data!r})")
+                         "real_cell, description (got "
+                         f"{sorted(data) if isinstance(data, dict) else data!r})")
     cell, expert = data.get("cell") or {}, data.get("expert") or {}
+    real = data.get("real_cell") or {}
     bad = sorted(set(expert) - set(EXPERT_KEYS))
     if not isinstance(cell, dict) or not isinstance(expert, dict) or bad:
         raise SystemExit(f"error: preset file {path}: key 'expert' takes {', '.join(EXPERT_KEYS)}"
@@ -58,7 +62,18 @@ def load_preset(name: str) -> dict:
         SimCellConfig.from_dict(cell)
     except (ValueError, TypeError) as e:
         raise SystemExit(f"error: preset file {path}: key 'cell': {e}") from None
-    return {"name": name, "path": str(path), "cell": cell, "expert": expert}
+    if not isinstance(real, dict):
+        raise SystemExit(f"error: preset file {path}: key 'real_cell' must be a mapping of real "
+                         "cell config keys (config/real_cell/)")
+    from diffusion_policy.env.real.real_cell import RealCellConfig
+    from diffusion_policy.env.real.ur10e_controller import RobotConfig
+
+    try:  # the real cell's and its controller's own validation (no device is touched)
+        RealCellConfig.from_dict(real)
+        RobotConfig.from_dict(dict(real.get("ur10e") or {}))
+    except (ValueError, TypeError) as e:
+        raise SystemExit(f"error: preset file {path}: key 'real_cell': {e}") from None
+    return {"name": name, "path": str(path), "cell": cell, "expert": expert, "real_cell": real}
 
 
 def add_preset_arg(parser: argparse.ArgumentParser) -> None:
@@ -88,7 +103,8 @@ def _dotlist(d: dict, prefix: str = "") -> list[str]:
 def apply_preset(args: argparse.Namespace, fold_cell: bool = True) -> dict | None:
     """Fold ``args.preset`` into ``args``: its cell overrides go before ``args.cell`` (so a
     ``--cell`` flag overrides them; ``fold_cell=False`` leaves ``args.cell`` alone for a caller
-    that places ``cell_items(preset)`` itself) and its expert settings fill the ``--expert-*``
+    that places ``cell_items(preset)`` itself), its real cell overrides go before
+    ``args.real_set`` where the command has one, and its expert settings fill the ``--expert-*``
     flags that were not given. Returns the loaded preset (None without ``--preset``)."""
     name = getattr(args, "preset", None)
     if not name:
@@ -96,6 +112,8 @@ def apply_preset(args: argparse.Namespace, fold_cell: bool = True) -> dict | Non
     preset = load_preset(name)
     if fold_cell:
         args.cell = cell_items(preset) + list(getattr(args, "cell", []) or [])
+    if hasattr(args, "real_set"):  # cycle_time.py --real-cell: --real-set flags win
+        args.real_set = _dotlist(preset["real_cell"]) + list(args.real_set or [])
     for key, attr in EXPERT_KEYS.items():
         if key in preset["expert"] and getattr(args, attr, None) is None:
             setattr(args, attr, preset["expert"][key])
