@@ -310,3 +310,24 @@ def test_bad_clear_height_swing_axes_and_slide_start_are_refused():
     with pytest.raises(ValueError, match="entry_start_accel_mps2"):
         RehangConfig(profile="timed", entry_start_accel_mps2=-1.0)
 
+
+
+def test_the_batched_joint_path_is_the_point_by_point_one_and_refuses_what_is_out_of_reach():
+    """``joint_path`` solves every 8th point in turn and the rest in one batch from the joint
+    interpolation of their neighbours: the same joint angles as solving every point from the
+    one before it (the branch kept), ~5x sooner; a point out of reach still raises."""
+    from diffusion_policy.control.ur10e_kinematics import solve_ik_batch
+
+    lim = T.MotionLimits()
+    w = np.array([[0.558, -0.022, 0.018], [0.558, -0.022, 0.6], [0.47, -0.45, 0.755],
+                  [0.35, -0.45, 0.755]])
+    pts = T.blended_path(w, [0.0, 0.3], 0.01)
+    batched, one_by_one = T.joint_path(pts, lim), T.joint_path(pts, lim, stride=1)
+    assert np.abs(batched - one_by_one).max() < 1e-7
+    tool = lim.tool()
+    reached = forward_kinematics_batch(batched, tool)[:, :3, 3]
+    assert np.abs(reached - pts).max() < 1e-8
+    q, err = solve_ik_batch(pts[:5], TOOL_DOWN_R, one_by_one[:5] + 0.01, tool)
+    assert err.max() < 1e-9 and np.abs(q - one_by_one[:5]).max() < 1e-7
+    with pytest.raises(ValueError, match="out of the UR10e's reach"):
+        T.joint_path(np.array([[0.6, 0.0, 0.3], [1.6, 0.0, 0.3]]), lim)

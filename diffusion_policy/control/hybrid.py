@@ -107,6 +107,10 @@ class HybridController:
         self.cell = cell
         self.cfg = cfg
         self.rehang_cfg = cfg.rehang or getattr(cell, "rehang_config", None) or RehangConfig()
+        if self.rehang_cfg.profile == "timed":
+            # the planner's libraries loaded now: on a real cell the rehang is planned on the
+            # robot's clock, with the bird held, and the first plan would pay for the import
+            import toppra  # noqa: F401
 
     # ------------------------------------------------------------------------------------------
     def run_episode(self, agent: PickAgent, seed: int | None = None, reset_options: dict | None = None,

@@ -18,7 +18,8 @@ from typing import Sequence
 import numpy as np
 
 from diffusion_policy.control.ur10e_kinematics import (JOINT_SPEED_LIMITS_RAD_S, TOOL_DOWN_R,
-                                                       forward_kinematics, solve_ik)
+                                                       forward_kinematics, solve_ik,
+                                                       solve_ik_batch)
 
 # a tool-down elbow-up seed over the table (the simulated cell's home shape)
 Q_SEED = np.array([np.pi, -2.0, 2.0, -1.5708, -1.5708, np.pi / 2])
@@ -94,20 +95,48 @@ def _line(a, b, step_m: float) -> np.ndarray:
     return a + (b - a) * np.linspace(0.0, 1.0, n + 1)[:, None]
 
 
-def joint_path(points_m: np.ndarray, limits: MotionLimits, q_seed=Q_SEED) -> np.ndarray:
-    """Tool-down joint angles (len, 6) along ``points_m``, each solved from the previous one (so
-    the arm stays on one branch); raises if a point cannot be reached."""
+def joint_path(points_m: np.ndarray, limits: MotionLimits, q_seed=Q_SEED,
+               stride: int = 8) -> np.ndarray:
+    """Tool-down joint angles (len, 6) along ``points_m``, on one branch: every ``stride``-th point
+    is solved from the one before it, the points between them from the joint-space interpolation
+    of those two, all at once (``solve_ik_batch``); a stretch that does not converge, or whose
+    joints jump, is solved point by point instead. Raises if a point cannot be reached."""
     tool = limits.tool()
+    pts = np.asarray(points_m, dtype=np.float64).reshape(-1, 3)
+    n = len(pts)
+    out = np.empty((n, 6))
+    knots = sorted(set(range(0, n, max(1, int(stride)))) | {n - 1})
     q = np.asarray(q_seed, dtype=np.float64)
-    out = np.empty((len(points_m), 6))
-    for i, p in enumerate(points_m):
-        q = solve_ik(p, TOOL_DOWN_R, q, tool, iters=200 if i == 0 else 30, tol=1e-9)
-        err = np.linalg.norm(forward_kinematics(q, tool)[:3, 3] - p)
-        if err > 1e-5:
-            raise ValueError(f"rehang path point {np.round(p, 3).tolist()} is out of the UR10e's "
-                             f"reach with the tool down ({err * 1e3:.1f} mm off)")
+    for k, i in enumerate(knots):  # the knots, each from the previous: the branch is kept
+        q = solve_ik(pts[i], TOOL_DOWN_R, q, tool, iters=200 if k == 0 else 30, tol=1e-9)
+        _check_reached(forward_kinematics(q, tool)[:3, 3], pts[i])
         out[i] = q
+    inner = np.setdiff1d(np.arange(n), knots)
+    if len(inner):
+        lo = np.asarray(knots)[np.searchsorted(knots, inner) - 1]
+        hi = np.asarray(knots)[np.searchsorted(knots, inner)]
+        w = ((inner - lo) / (hi - lo))[:, None]
+        seed = (1 - w) * out[lo] + w * out[hi]
+        q_in, err = solve_ik_batch(pts[inner], TOOL_DOWN_R, seed, tool, iters=30, tol=1e-9)
+        out[inner] = q_in
+        # a seed that slid onto another branch shows as a jump from its knot: redo those stretches
+        step = np.abs(out[inner] - seed).max(axis=1)
+        bad = np.unique(lo[(err > 1e-7) | (step > 0.2)])
+        for a in bad:
+            b = knots[knots.index(a) + 1]
+            q = out[a]
+            for i in range(a + 1, b):
+                q = solve_ik(pts[i], TOOL_DOWN_R, q, tool, iters=30, tol=1e-9)
+                _check_reached(forward_kinematics(q, tool)[:3, 3], pts[i])
+                out[i] = q
     return out
+
+
+def _check_reached(reached, p) -> None:
+    err = float(np.linalg.norm(reached - p))
+    if err > 1e-5:
+        raise ValueError(f"rehang path point {np.round(p, 3).tolist()} is out of the UR10e's "
+                         f"reach with the tool down ({err * 1e3:.1f} mm off)")
 
 
 def time_optimal(points_m: np.ndarray, limits: MotionLimits, q_seed=Q_SEED):

@@ -77,3 +77,45 @@ def solve_ik(target_pos, target_R, q0, tool=np.eye(4), iters: int = 200,
         J = (e_all[1:] - e).T / -h
         q = q + np.linalg.solve(J.T @ J + 1e-6 * np.eye(6), J.T @ e)
     return q
+
+
+def solve_ik_batch(target_pos, target_R, q0, tool=np.eye(4), iters: int = 30,
+                   tol: float = 1e-10) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`solve_ik` for many tool positions at once (one orientation): ``target_pos`` (n, 3)
+    from seeds ``q0`` (n, 6), every Newton step of all of them in one forward-kinematics batch.
+    Returns ``(q (n, 6), pose error (n,))``; a seed near its solution converges in a few steps."""
+    tp = np.atleast_2d(np.asarray(target_pos, dtype=np.float64))
+    q = np.atleast_2d(np.asarray(q0, dtype=np.float64)).copy()
+    n = len(q)
+    h = 1e-6
+    err = np.full(n, np.inf)
+    todo = np.arange(n)
+    for _ in range(iters):
+        qs = q[todo]
+        m = len(qs)
+        probe = np.concatenate([qs[:, None, :], qs[:, None, :] + h * np.eye(6)[None]], axis=1)
+        Ts = forward_kinematics_batch(probe.reshape(-1, 6), tool).reshape(m, 7, 4, 4)
+        dp = tp[todo, None, :] - Ts[:, :, :3, 3]
+        Re = target_R @ np.swapaxes(Ts[:, :, :3, :3], -1, -2)
+        dr = 0.5 * np.stack([Re[..., 2, 1] - Re[..., 1, 2], Re[..., 0, 2] - Re[..., 2, 0],
+                             Re[..., 1, 0] - Re[..., 0, 1]], axis=-1)
+        e_all = np.concatenate([dp, dr], axis=-1)  # (m, 7, 6)
+        e = e_all[:, 0]
+        err[todo] = np.linalg.norm(e, axis=1)
+        going = err[todo] >= tol
+        if not going.any():
+            break
+        todo, e, e_all = todo[going], e[going], e_all[going]
+        J = np.swapaxes(e_all[:, 1:] - e[:, None, :], 1, 2) / -h  # (k, 6 errors, 6 joints)
+        JT = np.swapaxes(J, 1, 2)
+        step = np.linalg.solve(JT @ J + 1e-6 * np.eye(6), (JT @ e[..., None]))[..., 0]
+        q[todo] = q[todo] + step
+    else:  # the last step's error, for the points that were still going
+        T = forward_kinematics_batch(q[todo], tool)
+        dp = tp[todo] - T[:, :3, 3]
+        Re = target_R @ np.swapaxes(T[:, :3, :3], -1, -2)
+        dr = 0.5 * np.stack([Re[:, 2, 1] - Re[:, 1, 2], Re[:, 0, 2] - Re[:, 2, 0],
+                             Re[:, 1, 0] - Re[:, 0, 1]], axis=-1)
+        err[todo] = np.linalg.norm(np.concatenate([dp, dr], axis=-1), axis=1)
+    return q, err
+
