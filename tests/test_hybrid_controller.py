@@ -155,16 +155,30 @@ class PathSpyCell(SpyCell):
         KinematicFakeCell.exec_actions(self, actions, timestamps)
 
 
-def test_the_rehang_goes_to_a_cells_exec_path_sampled_at_its_path_period():
+def test_the_rehang_goes_to_a_cells_exec_path_sampled_at_its_path_period(monkeypatch):
     """A cell with ``exec_path`` gets the whole rehang there, sampled every ``path_dt_s`` (the real
-    cell's controller then plays it under the checked-path envelope); the pick's targets still go
-    to ``exec_actions``. A cell without it gets the rehang through ``exec_actions`` at its control
-    period, as before."""
+    cell's controller then plays it under the checked-path envelope), planned once, in a thread,
+    as soon as the firing step was scheduled (a real cell's clock runs while it plans); the pick's
+    targets still go to ``exec_actions``. A cell without it gets the rehang through
+    ``exec_actions`` at its control period, planned after the pick, as before."""
+    import threading
+
+    from diffusion_policy.control import hybrid
+
+    planned_in = []
+
+    class Recorded(RehangTrajectory):
+        def __init__(self, *a, **k):
+            planned_in.append(threading.current_thread().name)
+            super().__init__(*a, **k)
+
+    monkeypatch.setattr(hybrid, "RehangTrajectory", Recorded)
     agent = ChunkAgent(chunk(BOTH, BOTH, BOTH))
     cfg = RehangConfig(profile="timed", swing_period_s=0.9)
     cell = PathSpyCell()
     r = HybridController(cell, rehang=cfg).run_episode(agent, seed=0)
     assert r.stable_grasp and len(cell.paths) == 1
+    assert planned_in == ["rehang-plan"]
     actions, ts = cell.paths[0]
     expect_t, expect_a = RehangTrajectory(r.grasp_pos, cfg).sample(0.02)
     assert np.allclose(np.diff(ts[:-1]), 0.02) and len(ts) == len(expect_t)
@@ -172,6 +186,7 @@ def test_the_rehang_goes_to_a_cells_exec_path_sampled_at_its_path_period():
     assert sum(len(a) for a, _ in cell.calls) == 3  # the pick only
     plain = SpyCell()
     r2 = HybridController(plain, rehang=cfg).run_episode(ChunkAgent(chunk(BOTH, BOTH, BOTH)), seed=0)
+    assert planned_in == ["rehang-plan", threading.current_thread().name]
     rehang_calls = plain.calls[1:]
     assert len(rehang_calls) == 1
     assert np.allclose(np.diff(rehang_calls[0][1][:-1]), plain.control_dt_s)

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import threading
 import time
 from dataclasses import dataclass, field
 from typing import Any, Callable, Sequence
@@ -134,8 +135,9 @@ class HybridController:
 
         grab(0)
         timing = None
+        ahead = _PlanAhead(self.rehang_cfg, enabled=hasattr(cell, "exec_path") and video is None)
         if cfg.timing == "timed" and not step_by_step:
-            timed = TimedPick(cell, detector, cfg, dt)
+            timed = TimedPick(cell, detector, cfg, dt, on_fire=ahead.start)
             n_pick, fired, last_action = timed.run(agent, max_steps, commanded, applied,
                                                    self._log_applied)
             timing = timed.summary()
@@ -150,6 +152,7 @@ class HybridController:
             idx = detector.first_fire_index(chunk)
             if idx is not None:
                 chunk, fired = chunk[: idx + 1], True
+                ahead.start(chunk[-1])
             t0 = cell.now()
             ts = t0 + dt * np.arange(1, len(chunk) + 1)
             if step_by_step:
@@ -174,7 +177,7 @@ class HybridController:
         grasp_pos = None
         if fired:
             grasp_pos = np.asarray(last_action[POS], dtype=np.float64)
-            self._rehang(grasp_pos, commanded, applied, video, n_pick)
+            self._rehang(grasp_pos, commanded, applied, video, n_pick, ahead.take(grasp_pos))
         cell.wait_until(cell.now() + cfg.settle_s)
         self._log_applied(cell.get_obs(), applied)
         info = cell.info()
@@ -193,7 +196,7 @@ class HybridController:
             grasp_pos=None if grasp_pos is None else grasp_pos.tolist(), info=info, seed=seed,
             exemplar=info.get("exemplar"), video=video, timing=timing)
 
-    def _rehang(self, grasp_pos, commanded, applied, video, n_pick):
+    def _rehang(self, grasp_pos, commanded, applied, video, n_pick, planned=None):
         cell, dt = self.cell, float(self.cell.control_dt_s)
         native = getattr(cell, "run_rehang", None)
         if native is not None:  # e.g. the real UR as one blended moveL path
@@ -201,8 +204,8 @@ class HybridController:
             return
         play = getattr(cell, "exec_path", None)  # a cell that plays checked paths as such
         if video is None and play is not None:  # (the real cell: at their own speed, finely)
-            times, actions = RehangTrajectory(grasp_pos, self.rehang_cfg).sample(
-                float(getattr(cell, "path_dt_s", dt)))
+            traj = planned or RehangTrajectory(grasp_pos, self.rehang_cfg)
+            times, actions = traj.sample(float(getattr(cell, "path_dt_s", dt)))
         else:
             play = cell.exec_actions
             times, actions = RehangTrajectory(grasp_pos, self.rehang_cfg).sample(dt)
@@ -225,6 +228,44 @@ class HybridController:
                             *np.asarray(obs["jaw_state"]).reshape(-1, 2)[-1].astype(float).tolist()])
 
 
+class _PlanAhead:
+    """The rehang planned in a thread from the firing step's target while that step still runs,
+    on a cell with a wall clock (one that takes ``exec_path``: the real cell), where the plan's
+    time (~0.3 s) would otherwise be spent holding the bird. Used only if the grasp turns out to
+    be that target (it is: the rehang starts from the last pick action); a sim cell's clock stops
+    while it plans, so there it is not used."""
+
+    def __init__(self, rehang_cfg: RehangConfig, enabled: bool):
+        self.cfg, self.enabled = rehang_cfg, enabled
+        self.pos: np.ndarray | None = None
+        self.thread: threading.Thread | None = None
+        self.result: dict = {}
+
+    def start(self, action) -> None:
+        if not self.enabled or self.thread is not None:
+            return
+        self.pos = np.asarray(action[POS], dtype=np.float64).copy()
+
+        def plan():
+            try:
+                self.result["traj"] = RehangTrajectory(self.pos, self.cfg)
+            except Exception as e:  # raised again where the plan is used
+                self.result["error"] = e
+
+        self.thread = threading.Thread(target=plan, name="rehang-plan", daemon=True)
+        self.thread.start()
+
+    def take(self, grasp_pos) -> RehangTrajectory | None:
+        if self.thread is None:
+            return None
+        self.thread.join()
+        if not np.allclose(np.asarray(grasp_pos, dtype=np.float64), self.pos, atol=1e-9):
+            return None
+        if "error" in self.result:
+            raise self.result["error"]
+        return self.result["traj"]
+
+
 class TimedPick:
     """The pick phase with diffusion_policy's timed, overlapping chunk execution.
 
@@ -233,8 +274,10 @@ class TimedPick:
     fed to the stable-grasp detector, counted as pick steps, logged as commanded).
     """
 
-    def __init__(self, cell, detector: StableGraspDetector, cfg: HybridConfig, dt: float):
+    def __init__(self, cell, detector: StableGraspDetector, cfg: HybridConfig, dt: float,
+                 on_fire: Callable[[np.ndarray], None] | None = None):
         self.cell, self.detector, self.cfg, self.dt = cell, detector, cfg, dt
+        self.on_fire = on_fire  # called with the firing action as soon as it is scheduled
         self.plan_t = np.zeros(0)
         self.plan_a = np.zeros((0, ACTION_DIM))
         self.executed_t: list[float] = []
@@ -291,6 +334,8 @@ class TimedPick:
             if idx is not None:
                 ts, chunk, fired = ts[: idx + 1], chunk[: idx + 1], True
             cell.exec_actions(chunk, ts)
+            if fired and self.on_fire is not None:
+                self.on_fire(chunk[-1])
             self.plan_t, self.plan_a = ts, chunk
             self.obs_to_action_s.append(float(ts[0] - t_obs))
             if fired or n_pick + len(ts) >= max_steps:
