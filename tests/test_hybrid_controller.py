@@ -173,12 +173,16 @@ def test_the_rehang_goes_to_a_cells_exec_path_sampled_at_its_path_period(monkeyp
             super().__init__(*a, **k)
 
     monkeypatch.setattr(hybrid, "RehangTrajectory", Recorded)
-    agent = ChunkAgent(chunk(BOTH, BOTH, BOTH))
+    held = [[HOME_M[0], HOME_M[1], HOME_M[2], *BOTH]] * 3  # closes and holds still (the expert)
     cfg = RehangConfig(profile="timed", swing_period_s=0.9)
     cell = PathSpyCell()
-    r = HybridController(cell, rehang=cfg).run_episode(agent, seed=0)
+    r = HybridController(cell, rehang=cfg).run_episode(ChunkAgent(held), seed=0)
     assert r.stable_grasp and len(cell.paths) == 1
-    assert planned_in == ["rehang-plan"]
+    assert planned_in == ["rehang-plan"]  # from the first closed step, while the detector counted
+    planned_in.clear()
+    r = HybridController(cell, rehang=cfg).run_episode(ChunkAgent(chunk(BOTH, BOTH, BOTH)), seed=0)
+    assert planned_in == ["rehang-plan"] * 3  # moving on while closed: planned again each step
+    assert r.stable_grasp and len(cell.paths) == 1
     actions, ts = cell.paths[0]
     expect_t, expect_a = RehangTrajectory(r.grasp_pos, cfg).sample(0.02)
     assert np.allclose(np.diff(ts[:-1]), 0.02) and len(ts) == len(expect_t)
@@ -186,7 +190,7 @@ def test_the_rehang_goes_to_a_cells_exec_path_sampled_at_its_path_period(monkeyp
     assert sum(len(a) for a, _ in cell.calls) == 3  # the pick only
     plain = SpyCell()
     r2 = HybridController(plain, rehang=cfg).run_episode(ChunkAgent(chunk(BOTH, BOTH, BOTH)), seed=0)
-    assert planned_in == ["rehang-plan", threading.current_thread().name]
+    assert planned_in == ["rehang-plan"] * 3 + [threading.current_thread().name]
     rehang_calls = plain.calls[1:]
     assert len(rehang_calls) == 1
     assert np.allclose(np.diff(rehang_calls[0][1][:-1]), plain.control_dt_s)

@@ -972,7 +972,7 @@ def test_a_checked_path_is_played_at_its_own_speed_and_keeps_its_corner(loop_fac
     t, pts, corner, duration = _checked_l_path()
     runs = {}
     for code in (CMD_SCHEDULE_PATH, CMD_SCHEDULE):
-        loop, robot = loop_factory()
+        loop, robot = loop_factory(path_max_speed_mps=1.0, path_max_accel_mps2=4.0)
         clock = ServoClock(monkeypatch)
         t0 = clock.t + 0.05
         n = int((duration + 1.6) / 0.004)
@@ -988,7 +988,7 @@ def test_a_checked_path_is_played_at_its_own_speed_and_keeps_its_corner(loop_fac
             assert loop.limiter.v_max == loop.cfg.max_speed_mps
     path_run, plain = runs[CMD_SCHEDULE_PATH], runs[CMD_SCHEDULE]
     own = (np.linalg.norm(np.diff(pts, axis=0), axis=1) / 0.02).max()  # the path's own peak
-    assert own > 0.5 and 0.95 * own < path_run["speed"] <= loop.cfg.path_max_speed_mps + 1e-9
+    assert own > 0.5 and 0.95 * own < path_run["speed"] <= loop.cfg.path_speed_mps + 1e-9
     assert plain["speed"] <= loop.cfg.max_speed_mps + 1e-9
     assert path_run["corner"] < 0.005 < 0.02 < plain["corner"]
     assert path_run["end"] < 1e-3
@@ -1005,7 +1005,7 @@ def test_an_ordinary_target_or_a_hold_ends_a_checked_path(loop_factory, monkeypa
 
     t, pts, corner, duration = _checked_l_path()
     for interrupt in ((CMD_SCHEDULE, [0.7, 0.2, 0.5]), (CMD_HOLD, [0, 0, 0])):
-        loop, _ = loop_factory()
+        loop, _ = loop_factory(path_max_speed_mps=1.0, path_max_accel_mps2=4.0)
         clock = ServoClock(monkeypatch)
         t0 = clock.t + 0.05
         first = clock.run(loop, 100, _cmds(*[(CMD_SCHEDULE_PATH, p, t0 + ti)
@@ -1020,3 +1020,40 @@ def test_an_ordinary_target_or_a_hold_ends_a_checked_path(loop_factory, monkeypa
         assert speed[brake:].max() <= loop.cfg.max_speed_mps + 1e-6, interrupt[0]
     with pytest.raises(ValueError, match="path_blend_window_s"):
         RobotConfig(path_blend_window_s=-0.1).validate()
+    with pytest.raises(ValueError, match="path_max_speed_mps"):
+        RobotConfig(path_max_speed_mps=0.0).validate()
+
+
+def test_a_checked_path_keeps_the_ordinary_caps_unless_they_are_raised(loop_factory, monkeypatch):
+    """By default a checked path is played under ``max_speed_mps`` like everything else (a first
+    contact at 0.05 m/s stays at 0.05), only with its own short smoothing window, so it still
+    keeps its corner; the faster envelope is an explicit setting."""
+    from diffusion_policy.env.real.ur10e_controller import CMD_SCHEDULE_PATH
+
+    t, pts, corner, _ = _checked_l_path()
+    loop, robot = loop_factory(max_speed_mps=0.05)
+    assert loop.cfg.path_speed_mps == 0.05 and loop.cfg.path_accel_mps2 == loop.cfg.max_accel_mps2
+    clock = ServoClock(monkeypatch)
+    path = clock.run(loop, 3000, _cmds(*[(CMD_SCHEDULE_PATH, p, clock.t + 0.05 + ti)
+                                         for p, ti in zip(pts, t)]))
+    speed = np.linalg.norm(np.diff(path, axis=0), axis=1) / loop.cfg.dt_s
+    assert speed.max() <= 0.05 + 1e-9
+    assert np.linalg.norm(path - corner, axis=1).min() < 0.005
+    assert not robot.protective_stopped
+
+
+def test_a_path_faster_than_the_cap_is_stretched_whole_with_its_jaw_times():
+    """``RealCell.exec_path`` under a path cap below the plan's speed: every sample time is
+    stretched by one factor from now, so the path's shape and its jaw commands keep their
+    places along it; a path within the cap is left as it is."""
+    from diffusion_policy.env.real.real_cell import fit_path_to_cap
+
+    t, pts, _, _ = _checked_l_path()
+    now = 100.0
+    ts = now + t
+    same, k1 = fit_path_to_cap(ts, pts, 5.0, now)
+    assert k1 == 1.0 and np.array_equal(same, ts)
+    slow, k = fit_path_to_cap(ts, pts, 0.05, now)
+    v = np.linalg.norm(np.diff(pts, axis=0), axis=1) / np.diff(slow)
+    assert k > 5 and v.max() <= 0.05 + 1e-9
+    assert np.allclose((slow - now) / (ts - now), k)  # one factor: jaws stay where they were

@@ -137,7 +137,7 @@ class HybridController:
         timing = None
         ahead = _PlanAhead(self.rehang_cfg, enabled=hasattr(cell, "exec_path") and video is None)
         if cfg.timing == "timed" and not step_by_step:
-            timed = TimedPick(cell, detector, cfg, dt, on_fire=ahead.start)
+            timed = TimedPick(cell, detector, cfg, dt, on_schedule=ahead.offer)
             n_pick, fired, last_action = timed.run(agent, max_steps, commanded, applied,
                                                    self._log_applied)
             timing = timed.summary()
@@ -152,7 +152,7 @@ class HybridController:
             idx = detector.first_fire_index(chunk)
             if idx is not None:
                 chunk, fired = chunk[: idx + 1], True
-                ahead.start(chunk[-1])
+            ahead.offer(chunk)
             t0 = cell.now()
             ts = t0 + dt * np.arange(1, len(chunk) + 1)
             if step_by_step:
@@ -229,11 +229,13 @@ class HybridController:
 
 
 class _PlanAhead:
-    """The rehang planned in a thread from the firing step's target while that step still runs,
-    on a cell with a wall clock (one that takes ``exec_path``: the real cell), where the plan's
-    time (~0.3 s) would otherwise be spent holding the bird. Used only if the grasp turns out to
-    be that target (it is: the rehang starts from the last pick action); a sim cell's clock stops
-    while it plans, so there it is not used."""
+    """The rehang planned in a thread from the first both-closed step's target while the
+    stable-grasp detector still counts, on a cell with a wall clock (one that takes
+    ``exec_path``: the real cell), where the plan's time (~0.3 s) would otherwise be spent holding
+    the bird. Used only if the grasp is that target (the rehang starts from the last pick action:
+    an agent that holds still while it closes, as the scripted expert does; one that moves on is
+    planned for again from each new closed target). A sim cell's clock stops while it plans, so there it
+    is not used."""
 
     def __init__(self, rehang_cfg: RehangConfig, enabled: bool):
         self.cfg, self.enabled = rehang_cfg, enabled
@@ -241,16 +243,29 @@ class _PlanAhead:
         self.thread: threading.Thread | None = None
         self.result: dict = {}
 
-    def start(self, action) -> None:
-        if not self.enabled or self.thread is not None:
+    def offer(self, actions) -> None:
+        """Each scheduled chunk of (binarized) pick actions, in order."""
+        if not self.enabled:
             return
-        self.pos = np.asarray(action[POS], dtype=np.float64).copy()
+        for a in np.asarray(actions, dtype=np.float64).reshape(-1, ACTION_DIM):
+            closed = bool(a[JAWS][0] > 0.5 and a[JAWS][1] > 0.5)
+            if not closed:
+                self.pos = None  # a jaw opened again: any plan so far is for another grasp
+            elif self.pos is None or not np.allclose(a[POS], self.pos, atol=1e-9):
+                self._start(a[POS])  # closed and moved on: plan again from here
+
+    def _start(self, pos) -> None:
+        # never waits for an earlier plan (the pick loop runs on the robot's clock): that one
+        # finishes on its own and is dropped
+        self.pos = np.asarray(pos, dtype=np.float64).copy()
+        result, target = {}, self.pos.copy()
+        self.result = result
 
         def plan():
             try:
-                self.result["traj"] = RehangTrajectory(self.pos, self.cfg)
+                result["traj"] = RehangTrajectory(target, self.cfg)
             except Exception as e:  # raised again where the plan is used
-                self.result["error"] = e
+                result["error"] = e
 
         self.thread = threading.Thread(target=plan, name="rehang-plan", daemon=True)
         self.thread.start()
@@ -259,7 +274,8 @@ class _PlanAhead:
         if self.thread is None:
             return None
         self.thread.join()
-        if not np.allclose(np.asarray(grasp_pos, dtype=np.float64), self.pos, atol=1e-9):
+        if self.pos is None or not np.allclose(np.asarray(grasp_pos, dtype=np.float64), self.pos,
+                                               atol=1e-9):
             return None
         if "error" in self.result:
             raise self.result["error"]
@@ -275,9 +291,9 @@ class TimedPick:
     """
 
     def __init__(self, cell, detector: StableGraspDetector, cfg: HybridConfig, dt: float,
-                 on_fire: Callable[[np.ndarray], None] | None = None):
+                 on_schedule: Callable[[np.ndarray], None] | None = None):
         self.cell, self.detector, self.cfg, self.dt = cell, detector, cfg, dt
-        self.on_fire = on_fire  # called with the firing action as soon as it is scheduled
+        self.on_schedule = on_schedule  # called with each chunk as it is scheduled
         self.plan_t = np.zeros(0)
         self.plan_a = np.zeros((0, ACTION_DIM))
         self.executed_t: list[float] = []
@@ -334,8 +350,8 @@ class TimedPick:
             if idx is not None:
                 ts, chunk, fired = ts[: idx + 1], chunk[: idx + 1], True
             cell.exec_actions(chunk, ts)
-            if fired and self.on_fire is not None:
-                self.on_fire(chunk[-1])
+            if self.on_schedule is not None:
+                self.on_schedule(chunk)
             self.plan_t, self.plan_a = ts, chunk
             self.obs_to_action_s.append(float(ts[0] - t_obs))
             if fired or n_pick + len(ts) >= max_steps:

@@ -30,3 +30,12 @@ expert:
   grasp_height: lower_hock
   touchdown_speed_mps: 0.1    # the descent's last 15 mm
   pad_clearance_m: 0.002      # the pads' lower edges at least 2 mm above the table
+# the same cell on the real stack (cycle_time.py --real-cell, before its --real-set flags; on the
+# robot: eval_real.py cell.ur10e.*). Raise these only as the cell's risk assessment allows.
+real_cell:
+  ur10e:
+    max_speed_mps: 0.8        # the 4x expert's approach moves at up to 0.72 m/s (default cap 0.3)
+    max_accel_mps2: 3.0
+    blend_window_s: 0.1       # its targets' smoothing (default 2 x 0.3 / 1.5 = 0.4 s trails by 0.2 s)
+    path_max_speed_mps: 1.0   # the checked rehang at its planned speed, the UR10e's TCP rating
+    path_max_accel_mps2: 4.0  # its 2 m/s^2 per base axis, as a vector (3.5)

@@ -96,6 +96,19 @@ class TrialAborted(RuntimeError):
         self.faults = sorted(faults)
 
 
+def fit_path_to_cap(timestamps, positions, cap_mps: float, now_s: float):
+    """A path's sample times, stretched from ``now_s`` so that no segment between samples (nor
+    the first one's arrival) is faster than ``cap_mps``; returns ``(times, factor)`` (factor 1:
+    unchanged)."""
+    t = np.asarray(timestamps, dtype=np.float64).reshape(-1)
+    p = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
+    if len(t) < 2 or not np.isfinite(cap_mps):
+        return t.copy(), 1.0
+    v = float((np.linalg.norm(np.diff(p, axis=0), axis=1) / np.maximum(np.diff(t), 1e-9)).max())
+    k = max(1.0, v / cap_mps * 1.001) if v > cap_mps else 1.0
+    return (now_s + (t - now_s) * k) if k > 1.0 else t.copy(), k
+
+
 class _Schedule:
     """Timestamped targets waiting for the feeder (sorted by time), each marked whether it is a
     sample of a checked path (``RealCell.exec_path``)."""
@@ -150,6 +163,7 @@ class RealCell:
         self._label: tuple[bool | None, str | None] = (None, None)
         self._n_stale = 0
         self._n_sent = 0
+        self._path_slowed_logged = False  # one line per cell when a path is played slower
         # stamps of the targets the arm follows: a target sent later with an earlier stamp replaces
         # the ones after it in the controller's path, as it does here
         self._path_t: collections.deque = collections.deque(maxlen=4096)
@@ -343,7 +357,18 @@ class RealCell:
         checked against the UR10e's joint and TCP limits (the rehang): the controller plays them
         at their own speed with only their knots smoothed (``ur10e.path_*``), where a policy's
         targets stay under ``ur10e.max_speed_mps`` and its smoothing window. The next
-        ``exec_actions`` ends it."""
+        ``exec_actions`` ends it. A path faster than the controller's path cap
+        (``ur10e.path_max_speed_mps``, by default ``max_speed_mps``) is played that much slower,
+        its jaw commands with it (one line says so), so the jaws still open where the plan
+        opens them."""
+        actions = np.asarray(actions, dtype=np.float64).reshape(-1, 5)
+        cap = float(self.robot.cfg.path_speed_mps) if self.robot is not None else np.inf
+        timestamps, k = fit_path_to_cap(timestamps, actions[:, POS], cap, now_s())
+        if k > 1.0 and not self._path_slowed_logged:
+            self._path_slowed_logged = True
+            log.warning("real cell: the rehang is planned at up to %.2f m/s, above "
+                        "ur10e.path_max_speed_mps (%.2f m/s): played %.1fx slower, jaws with it "
+                        "(raise the path cap as the cell's risk assessment allows)", k * cap, cap, k)
         self._exec(actions, timestamps, path=True)
 
     def _exec(self, actions, timestamps, path: bool) -> None:

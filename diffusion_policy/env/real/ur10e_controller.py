@@ -153,11 +153,14 @@ class RobotConfig:
     blend_window_s: float | None = None  # path smoothing; None: 2 max_speed / max_accel
     # A planned path whose every sample was checked against the UR10e's joint and TCP limits
     # (the rehang, control/trajectory.py; ``schedule_path_waypoint``) is played under this
-    # envelope instead: its own speed, and only its sample knots smoothed, so that the arm neither
-    # trails it nor cuts its corners (a 0.4 s average cut the slide into the shackle's slots).
-    # Any ordinary target (a policy's, a teleoperator's) ends it: those keep the cap above.
-    path_max_speed_mps: float = 1.0  # the UR10e's TCP speed rating, the rehang planner's limit
-    path_max_accel_mps2: float = 4.0  # the planner's 2 m/s^2 per base axis, as a vector (3.5)
+    # envelope instead, with only its sample knots smoothed, so that the arm does not cut its
+    # corners (a 0.4 s average cut the slide into the shackle's slots). Its speed and
+    # acceleration caps default to the ones above: raising them (e.g. 1.0 m/s, 4 m/s^2 for the
+    # timed full-speed rehang, the UR10e's TCP rating) is a decision for the cell's risk
+    # assessment, and a first contact at max_speed_mps=0.05 stays at 0.05 everywhere.
+    # Any ordinary target (a policy's, a teleoperator's) ends the path: those keep the caps above.
+    path_max_speed_mps: float | None = None  # None: max_speed_mps
+    path_max_accel_mps2: float | None = None  # None: max_accel_mps2
     path_blend_window_s: float = 0.04  # two of the path's 20 ms samples; 0: none
     watchdog_timeout_s: float = 0.5
     rtde_watchdog_hz: float = 10.0  # robot-side: the UR stops the script if servo cycles stop (0: off)
@@ -199,9 +202,13 @@ class RobotConfig:
         if len(self.tool_rotvec) != 3:
             raise ValueError("robot.tool_rotvec needs 3 values (a rotation vector, rad)")
         for name in ("max_speed_mps", "max_accel_mps2", "watchdog_timeout_s", "payload_kg",
-                     "max_rot_speed_rad_s", "path_max_speed_mps", "path_max_accel_mps2"):
+                     "max_rot_speed_rad_s"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"robot.{name} must be positive, got {getattr(self, name)}")
+        for name in ("path_max_speed_mps", "path_max_accel_mps2"):
+            if getattr(self, name) is not None and not getattr(self, name) > 0:
+                raise ValueError(f"robot.{name} must be positive (or null: the ordinary cap), "
+                                 f"got {getattr(self, name)}")
         if self.path_blend_window_s < 0:
             raise ValueError(f"robot.path_blend_window_s={self.path_blend_window_s}: use >= 0 s")
         WorkspaceBox(self.workspace_low_m, self.workspace_high_m)  # raises on a bad box
@@ -209,6 +216,15 @@ class RobotConfig:
     @property
     def dt_s(self) -> float:
         return 1.0 / self.frequency_hz
+
+    @property
+    def path_speed_mps(self) -> float:
+        return float(self.max_speed_mps if self.path_max_speed_mps is None else self.path_max_speed_mps)
+
+    @property
+    def path_accel_mps2(self) -> float:
+        return float(self.max_accel_mps2 if self.path_max_accel_mps2 is None
+                     else self.path_max_accel_mps2)
 
     @property
     def blend_s(self) -> float:
@@ -661,6 +677,7 @@ class ControlLoop:
         self._logs = RateLimitedLog(log, cfg.log_interval_s)
         self.path_until_s: float | None = None  # playing a checked path up to this waypoint time
         self.n_path_waypoints = 0
+        self.n_path_queued = 0  # consecutive path samples scheduled since the last other target
         reading = backend.read()
         now = now_s()
         self.interp = WaypointInterpolator(now, reading.tcp_pose[:3])
@@ -709,9 +726,10 @@ class ControlLoop:
         cfg, lim = self.cfg, self.limiter
         if on:
             self.path_until_s = max(until_s, self.path_until_s or until_s)
-            lim.v_max, lim.a_max = cfg.path_max_speed_mps, cfg.path_max_accel_mps2
+            lim.v_max, lim.a_max = cfg.path_speed_mps, cfg.path_accel_mps2
         elif self.path_until_s is not None:
             self.path_until_s = None
+            self.n_path_queued = 0
             # the limiter brakes from the path's speed to the cap at max_accel: it never jumps
             lim.v_max, lim.a_max = cfg.max_speed_mps, cfg.max_accel_mps2
 
@@ -797,7 +815,16 @@ class ControlLoop:
                 window = self.window_s
                 # the blend lags the path by half its window: plan that much earlier
                 t_plan = max(float(t) - 0.5 * window, now + self.cfg.dt_s)
-                self.interp.schedule(pos, t_plan, now, self.limiter.v_max, keep_past_s=window)
+                if path and self.n_path_queued > 0:
+                    # a path's samples follow one another: held back by the cap, a sample must
+                    # not replace the ones before it (an ordinary target replaces the future),
+                    # or the path would cut from its last kept point straight to this one
+                    t_plan = max(t_plan, self.interp.end_time_s + 1e-6)
+                self.n_path_queued = self.n_path_queued + 1 if path else 0
+                t_given = self.interp.schedule(pos, t_plan, now, self.limiter.v_max,
+                                               keep_past_s=window)
+                if path:  # held to the cap, the path ends later than asked: so does its envelope
+                    self.path_until_s = max(self.path_until_s, t_given)
                 self.last_waypoint_t = float(t)
         return True
 
@@ -1100,7 +1127,8 @@ class UR10eController:
     def schedule_path_waypoint(self, pos_m, t_s: float) -> None:
         """As ``schedule_waypoint``, for one sample of a planned path already checked against
         the UR10e's limits: played under ``path_max_speed_mps`` / ``path_max_accel_mps2`` with
-        ``path_blend_window_s``, until an ordinary waypoint or a hold ends it."""
+        ``path_blend_window_s``, until an ordinary waypoint or a hold ends it (the caps default
+        to the ordinary ones)."""
         self._send(CMD_SCHEDULE_PATH, pos_m, t_s)
 
     def hold(self) -> None:
