@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import os
 import threading
 import time
 from dataclasses import dataclass, field
@@ -228,6 +229,16 @@ class HybridController:
                             *np.asarray(obs["jaw_state"]).reshape(-1, 2)[-1].astype(float).tolist()])
 
 
+def _lower_this_threads_priority(nice: int = 10) -> None:
+    """Lower the calling thread's CPU priority (Linux: a thread's id is a process id to
+    ``setpriority``); elsewhere, or if refused, it runs at the process's."""
+    try:
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(),
+                       min(19, os.getpriority(os.PRIO_PROCESS, 0) + nice))
+    except (AttributeError, OSError):
+        pass
+
+
 class _PlanAhead:
     """The rehang planned in a thread from the first both-closed step's target while the
     stable-grasp detector still counts, on a cell with a wall clock (one that takes
@@ -262,6 +273,7 @@ class _PlanAhead:
         self.result = result
 
         def plan():
+            _lower_this_threads_priority()  # the servo loop and the cell's devices come first
             try:
                 result["traj"] = RehangTrajectory(target, self.cfg)
             except Exception as e:  # raised again where the plan is used
