@@ -59,21 +59,15 @@ def test_a_bad_preset_is_one_line_naming_the_file(tmp_path):
     with pytest.raises(SystemExit, match="no such preset.*fast"):
         load_preset("fastest")
     bad = tmp_path / "p.yaml"
-    bad.write_text("cell: {osc_kp: 1000}\nexpert: {speedy: 3}\n")
-    with pytest.raises(SystemExit, match=r"p\.yaml.*unknown: speedy"):
-        load_preset(str(bad))
-    bad.write_text("cell: {rehang: {profile: wobbly}}\n")
-    with pytest.raises(SystemExit, match=r"p\.yaml: key 'cell'.*profile"):
-        load_preset(str(bad))
-    bad.write_text("cel: {}\n")
-    with pytest.raises(SystemExit, match="top-level keys"):
-        load_preset(str(bad))
-    bad.write_text("real_cell: {ur10e: {max_speed_mps: -1}}\n")
-    with pytest.raises(SystemExit, match=r"p\.yaml: key 'real_cell'.*max_speed_mps"):
-        load_preset(str(bad))
-    bad.write_text("real_cell: {control_rate: 10}\n")
-    with pytest.raises(SystemExit, match=r"p\.yaml: key 'real_cell'.*control_rate"):
-        load_preset(str(bad))
+    for text, says in [("cell: {osc_kp: 1000}\nexpert: {speedy: 3}\n", r"p\.yaml.*unknown: speedy"),
+                       ("cell: {rehang: {profile: wobbly}}\n", r"p\.yaml: key 'cell'.*profile"),
+                       ("cel: {}\n", "top-level keys"),
+                       ("real_cell: {ur10e: {max_speed_mps: -1}}\n",
+                        r"p\.yaml: key 'real_cell'.*max_speed_mps"),
+                       ("real_cell: {control_rate: 10}\n", r"p\.yaml: key 'real_cell'.*control_rate")]:
+        bad.write_text(text)
+        with pytest.raises(SystemExit, match=says):
+            load_preset(str(bad))
 
 
 def test_a_presets_real_cell_settings_go_before_the_real_set_flags(tmp_path):
