@@ -245,8 +245,8 @@ class _PlanAhead:
     ``exec_path``: the real cell), where the plan's time (~0.3 s) would otherwise be spent holding
     the bird. Used only if the grasp is that target (the rehang starts from the last pick action:
     an agent that holds still while it closes, as the scripted expert does; one that moves on is
-    planned for again from each new closed target). A sim cell's clock stops while it plans, so there it
-    is not used."""
+    planned for again from each new closed target). A sim cell's clock stops while it plans, so
+    there it is not used."""
 
     def __init__(self, rehang_cfg: RehangConfig, enabled: bool):
         self.cfg, self.enabled = rehang_cfg, enabled

@@ -677,7 +677,7 @@ class ControlLoop:
         self._logs = RateLimitedLog(log, cfg.log_interval_s)
         self.path_until_s: float | None = None  # playing a checked path up to this waypoint time
         self.n_path_waypoints = 0
-        self.n_path_queued = 0  # consecutive path samples scheduled since the last other target
+        self.last_was_path = False  # the last waypoint scheduled was a path sample
         reading = backend.read()
         now = now_s()
         self.interp = WaypointInterpolator(now, reading.tcp_pose[:3])
@@ -729,7 +729,7 @@ class ControlLoop:
             lim.v_max, lim.a_max = cfg.path_speed_mps, cfg.path_accel_mps2
         elif self.path_until_s is not None:
             self.path_until_s = None
-            self.n_path_queued = 0
+            self.last_was_path = False
             # the limiter brakes from the path's speed to the cap at max_accel: it never jumps
             lim.v_max, lim.a_max = cfg.max_speed_mps, cfg.max_accel_mps2
 
@@ -815,12 +815,12 @@ class ControlLoop:
                 window = self.window_s
                 # the blend lags the path by half its window: plan that much earlier
                 t_plan = max(float(t) - 0.5 * window, now + self.cfg.dt_s)
-                if path and self.n_path_queued > 0:
+                if path and self.last_was_path:
                     # a path's samples follow one another: held back by the cap, a sample must
                     # not replace the ones before it (an ordinary target replaces the future),
                     # or the path would cut from its last kept point straight to this one
                     t_plan = max(t_plan, self.interp.end_time_s + 1e-6)
-                self.n_path_queued = self.n_path_queued + 1 if path else 0
+                self.last_was_path = path
                 t_given = self.interp.schedule(pos, t_plan, now, self.limiter.v_max,
                                                keep_past_s=window)
                 if path:  # held to the cap, the path ends later than asked: so does its envelope
