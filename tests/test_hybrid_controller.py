@@ -181,7 +181,9 @@ def test_the_rehang_goes_to_a_cells_exec_path_sampled_at_its_path_period(monkeyp
     assert planned_in == ["rehang-plan"]  # from the first closed step, while the detector counted
     planned_in.clear()
     r = HybridController(cell, rehang=cfg).run_episode(ChunkAgent(chunk(BOTH, BOTH, BOTH)), seed=0)
-    assert planned_in == ["rehang-plan"] * 3  # moving on while closed: planned again each step
+    # moving on while closed, the plan still running: one planning thread at a time, so the
+    # grasp (the last target) is planned after the pick
+    assert planned_in == ["rehang-plan", threading.current_thread().name]
     assert r.stable_grasp and len(cell.paths) == 1
     actions, ts = cell.paths[0]
     expect_t, expect_a = RehangTrajectory(r.grasp_pos, cfg).sample(0.02)
@@ -190,7 +192,7 @@ def test_the_rehang_goes_to_a_cells_exec_path_sampled_at_its_path_period(monkeyp
     assert sum(len(a) for a, _ in cell.calls) == 3  # the pick only
     plain = SpyCell()
     r2 = HybridController(plain, rehang=cfg).run_episode(ChunkAgent(chunk(BOTH, BOTH, BOTH)), seed=0)
-    assert planned_in == ["rehang-plan"] * 3 + [threading.current_thread().name]
+    assert planned_in[2:] == [threading.current_thread().name]  # the plain cell: after the pick
     rehang_calls = plain.calls[1:]
     assert len(rehang_calls) == 1
     assert np.allclose(np.diff(rehang_calls[0][1][:-1]), plain.control_dt_s)

@@ -245,8 +245,8 @@ class _PlanAhead:
     ``exec_path``: the real cell), where the plan's time (~0.3 s) would otherwise be spent holding
     the bird. Used only if the grasp is that target (the rehang starts from the last pick action:
     an agent that holds still while it closes, as the scripted expert does; one that moves on is
-    planned for again from each new closed target). A sim cell's clock stops while it plans, so
-    there it is not used."""
+    planned for again from a later closed target, one plan at a time, or after the pick). A sim
+    cell's clock stops while it plans, so there it is not used."""
 
     def __init__(self, rehang_cfg: RehangConfig, enabled: bool):
         self.cfg, self.enabled = rehang_cfg, enabled
@@ -263,11 +263,15 @@ class _PlanAhead:
             if not closed:
                 self.pos = None  # a jaw opened again: any plan so far is for another grasp
             elif self.pos is None or not np.allclose(a[POS], self.pos, atol=1e-9):
-                self._start(a[POS])  # closed and moved on: plan again from here
+                if self.thread is not None and self.thread.is_alive():
+                    # moved on while a plan runs: one planning thread at a time (an agent that
+                    # keeps moving would otherwise start one a step, and their Python would
+                    # starve the cell's feeder thread); planned again once it is done
+                    self.pos = None
+                else:
+                    self._start(a[POS])
 
     def _start(self, pos) -> None:
-        # never waits for an earlier plan (the pick loop runs on the robot's clock): that one
-        # finishes on its own and is dropped
         self.pos = np.asarray(pos, dtype=np.float64).copy()
         result, target = {}, self.pos.copy()
         self.result = result
