@@ -273,6 +273,17 @@ class TimedMove:
                               self.duration_s))
 
 
+def _excess(t, p, limits: MotionLimits, q_seed) -> tuple[float, JointCheck]:
+    """How far a sampled move goes past ``limits`` (joint speed, joint acceleration as the speed
+    it implies, TCP speed; <= 1: within), with its joint check: the re-plan test of
+    ``plan_move`` and ``straight_move``."""
+    chk = check_joint_limits(t, p, limits, q_seed)
+    tcp_speed = float(np.linalg.norm(np.gradient(p, t, axis=0), axis=1).max())
+    k = limits.speed_scale
+    return max(chk.max_speed_frac / k, np.sqrt(chk.max_accel_frac) / k,
+               tcp_speed / (limits.tcp_speed_mps * k)), chk
+
+
 def plan_move(waypoints_m, limits: MotionLimits, blend_m=0.0, swing_period_s: float | None = None,
               q_seed=Q_SEED, smooth_s: float | None = None, margin: float = 0.9, tries: int = 4,
               step_m: float = 0.01, check_dt_s: float = 0.02, shape_axes: str = "xyz") -> TimedMove:
@@ -293,12 +304,7 @@ def plan_move(waypoints_m, limits: MotionLimits, blend_m=0.0, swing_period_s: fl
         duration, f = time_optimal(pts, lim, q_seed)
         duration, f = shaped(f, duration, swing_period_s, smooth_s, shape_axes)
         t = np.linspace(0.0, duration, max(3, int(np.ceil(duration / check_dt_s)) + 1))
-        p = f(t)
-        chk = check_joint_limits(t, p, limits, q_seed)
-        tcp_speed = float(np.linalg.norm(np.gradient(p, t, axis=0), axis=1).max())
-        over = max(chk.max_speed_frac / limits.speed_scale,
-                   np.sqrt(chk.max_accel_frac) / limits.speed_scale,
-                   tcp_speed / (limits.tcp_speed_mps * limits.speed_scale))
+        over, chk = _excess(t, f(t), limits, q_seed)
         if over <= 1.0 + 1e-6:
             return TimedMove(duration, f, pts, chk.q_end)
         scale *= 0.97 / over
@@ -338,9 +344,7 @@ def straight_move(a_m, b_m, limits: MotionLimits, start_accel_mps2: float, q_see
             return a + np.minimum(s, d)[:, None] * u
 
         t = np.linspace(0.0, duration, max(3, int(np.ceil(duration / check_dt_s)) + 1))
-        chk = check_joint_limits(t, f(t), limits, q_seed)
-        over = max(chk.max_speed_frac / limits.speed_scale,
-                   np.sqrt(chk.max_accel_frac) / limits.speed_scale)
+        over, chk = _excess(t, f(t), limits, q_seed)
         if over <= 1.0 + 1e-6:
             return TimedMove(duration, f, np.stack([a, b]), chk.q_end)
         scale *= 0.97 / over
