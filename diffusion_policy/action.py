@@ -303,29 +303,39 @@ class RehangConfig:
                 raise ValueError(f"rehang.{name} must be >= 0, got {getattr(self, name)}")
 
 
-def trapezoid_duration(dist_m: float, v_max: float, a_max: float) -> float:
-    """Rest-to-rest time over ``dist_m`` with speed and acceleration limits (triangular if short)."""
+def _trapezoid(dist_m: float, v_max: float, a_max: float, a_stop: float | None):
+    """Peak speed and the three phase times of a rest-to-rest move (speed up at ``a_max``, brake
+    at ``a_stop``, default the same; triangular when too short to reach ``v_max``)."""
+    a_stop = a_max if a_stop is None else a_stop
+    v_peak = min(v_max, float(np.sqrt(2.0 * dist_m * a_max * a_stop / (a_max + a_stop))))
+    t_acc, t_dec = v_peak / a_max, v_peak / a_stop
+    return v_peak, t_acc, (dist_m - 0.5 * v_peak * (t_acc + t_dec)) / v_peak, t_dec
+
+
+def trapezoid_duration(dist_m: float, v_max: float, a_max: float,
+                       a_stop: float | None = None) -> float:
+    """Rest-to-rest time over ``dist_m`` with a speed limit, starting at ``a_max`` and braking at
+    ``a_stop`` (default ``a_max``); triangular if short."""
     if dist_m <= 0:
         return 0.0
-    d_ramp = v_max * v_max / a_max  # distance to accelerate to v_max and brake again
-    if dist_m <= d_ramp:
-        return 2.0 * np.sqrt(dist_m / a_max)
-    return dist_m / v_max + v_max / a_max
+    _, t_acc, t_cruise, t_dec = _trapezoid(dist_m, v_max, a_max, a_stop)
+    return t_acc + t_cruise + t_dec
 
 
-def trapezoid_progress(t: np.ndarray, dist_m: float, v_max: float, a_max: float) -> np.ndarray:
+def trapezoid_progress(t: np.ndarray, dist_m: float, v_max: float, a_max: float,
+                       a_stop: float | None = None) -> np.ndarray:
     """Distance covered at times ``t`` (s, from the segment start) under the same profile."""
     t = np.asarray(t, dtype=np.float64)
     if dist_m <= 0:
         return np.zeros_like(t)
-    T = trapezoid_duration(dist_m, v_max, a_max)
+    v_peak, t_acc, t_cruise, t_dec = _trapezoid(dist_m, v_max, a_max, a_stop)
+    a_stop = a_max if a_stop is None else a_stop
+    T = t_acc + t_cruise + t_dec
     t = np.clip(t, 0.0, T)
-    v_peak = min(v_max, np.sqrt(dist_m * a_max))
-    t_acc = v_peak / a_max
     s = np.where(
         t < t_acc, 0.5 * a_max * t * t,
-        np.where(t <= T - t_acc, 0.5 * a_max * t_acc ** 2 + v_peak * (t - t_acc),
-                 dist_m - 0.5 * a_max * (T - t) ** 2))
+        np.where(t <= t_acc + t_cruise, 0.5 * a_max * t_acc ** 2 + v_peak * (t - t_acc),
+                 dist_m - 0.5 * a_stop * (T - t) ** 2))
     return np.minimum(s, dist_m)
 
 

@@ -17,6 +17,7 @@ from typing import Sequence
 
 import numpy as np
 
+from diffusion_policy.action import trapezoid_duration, trapezoid_progress
 from diffusion_policy.control.ur10e_kinematics import (JOINT_SPEED_LIMITS_RAD_S, TOOL_DOWN_R,
                                                        forward_kinematics, solve_ik,
                                                        solve_ik_batch)
@@ -331,17 +332,10 @@ def straight_move(a_m, b_m, limits: MotionLimits, start_accel_mps2: float, q_see
     for _ in range(tries):
         k = limits.speed_scale * scale
         v, a1, a2 = limits.tcp_speed_mps * k, start_accel_mps2 * k * k, limits.tcp_accel_mps2 * k * k
-        vp = min(v, float(np.sqrt(2.0 * d * a1 * a2 / (a1 + a2))))
-        t1, t3 = vp / a1, vp / a2
-        t2 = (d - 0.5 * vp * (t1 + t3)) / vp
-        duration = t1 + t2 + t3
+        duration = trapezoid_duration(d, v, a1, a2)
 
-        def f(t, vp=vp, a1=a1, a2=a2, t1=t1, t2=t2, duration=duration):
-            t = np.clip(np.atleast_1d(np.asarray(t, dtype=np.float64)), 0.0, duration)
-            s = np.where(t < t1, 0.5 * a1 * t * t,
-                         np.where(t < t1 + t2, 0.5 * a1 * t1 * t1 + vp * (t - t1),
-                                  d - 0.5 * a2 * (duration - t) ** 2))
-            return a + np.minimum(s, d)[:, None] * u
+        def f(t, v=v, a1=a1, a2=a2):
+            return a + trapezoid_progress(np.atleast_1d(t), d, v, a1, a2)[:, None] * u
 
         t = np.linspace(0.0, duration, max(3, int(np.ceil(duration / check_dt_s)) + 1))
         over, chk = _excess(t, f(t), limits, q_seed)
