@@ -29,29 +29,34 @@ def force_fp32() -> bool:
 
 
 @functools.lru_cache(maxsize=None)
-def cpu_model() -> str:
-    """The CPU's model name (``lscpu``'s "Model name"), for every figure a benchmark prints."""
+def _cpuinfo() -> str:
+    """/proc/cpuinfo, read once ("" where it is missing)."""
     try:
         with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
+            return f.read()
     except OSError:
-        pass
-    return platform.processor() or platform.machine() or "unknown CPU"
+        return ""
+
+
+def _cpuinfo_field(key: str) -> str | None:
+    for line in _cpuinfo().splitlines():
+        name, sep, value = line.partition(":")
+        if sep and name.strip() == key:
+            return value.strip()
+    return None
+
+
+@functools.lru_cache(maxsize=None)
+def cpu_model() -> str:
+    """The CPU's model name (``lscpu``'s "Model name"), for every figure a benchmark prints."""
+    return (_cpuinfo_field("model name") or platform.processor() or platform.machine()
+            or "unknown CPU")
 
 
 @functools.lru_cache(maxsize=None)
 def cpu_flags() -> frozenset[str]:
     """ISA flags of this CPU as the kernel reports them (empty where /proc/cpuinfo is missing)."""
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("flags"):
-                    return frozenset(line.split(":", 1)[1].split())
-    except OSError:
-        pass
-    return frozenset()
+    return frozenset((_cpuinfo_field("flags") or "").split())
 
 
 def parse_cpu_id(cpuinfo: str) -> tuple[str, int | None, int | None]:
@@ -77,11 +82,7 @@ def cpu_id() -> tuple[str, int | None, int | None]:
     "AMD EPYC", while the family and model still tell the generations apart, and CPUs shown under
     that one name trained the image policy's CPU profile 3.0x apart (a Zen 1 against a later one:
     docs/results/bench_policy_amd_epyc_zen1_avx2)."""
-    try:
-        with open("/proc/cpuinfo") as f:
-            return parse_cpu_id(f.read())
-    except OSError:
-        return "", None, None
+    return parse_cpu_id(_cpuinfo())
 
 
 def amd_generation(family: int | None, model: int | None) -> str:
