@@ -196,4 +196,7 @@ def test_the_rehang_goes_to_a_cells_exec_path_sampled_at_its_path_period(monkeyp
     rehang_calls = plain.calls[1:]
     assert len(rehang_calls) == 1
     assert np.allclose(np.diff(rehang_calls[0][1][:-1]), plain.control_dt_s)
-    assert r2.success == r.success
+    # the same move from the same grasp, only sampled at the plain cell's control period
+    assert np.allclose(r2.grasp_pos, r.grasp_pos)
+    assert np.allclose(rehang_calls[0][0],
+                       RehangTrajectory(r2.grasp_pos, cfg).sample(plain.control_dt_s)[1])

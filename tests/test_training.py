@@ -145,7 +145,8 @@ def test_train_py_trains_and_checkpoint_loads(config, kind, stores, tmp_path):
     assert "val_action_mse" in epochs[-1]
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["global_step"] == len(steps) and summary["epochs"] == 2
-    assert Path(summary["best_checkpoint"]).exists()
+    assert not Path(summary["best_checkpoint"]).is_absolute()  # the run folder can be moved
+    assert (run_dir / summary["best_checkpoint"]).exists()
     assert (run_dir / ".hydra" / "config.yaml").exists()
     assert "training curves:" in proc.stdout
     assert (run_dir / "summary.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

@@ -156,8 +156,8 @@ class Experiment:
         summary = self.train_dir(method) / "summary.json"
         if summary.exists():
             best = json.loads(summary.read_text()).get("best_checkpoint")
-            if best and Path(best).exists():
-                return Path(best)
+            if best and (self.train_dir(method) / best).exists():  # relative to the run folder
+                return self.train_dir(method) / best
         return self.train_dir(method) / "checkpoints" / "latest.ckpt"
 
     def eval_cmd(self, method: str, heldout: bool) -> list[str]:

@@ -693,21 +693,24 @@ class TrainWorkspace:
 
     def summary(self, last_metrics: Mapping, wall_s: float) -> dict:
         best = self.topk.best
+
+        def rel(path) -> str:  # the run folder stays valid where it is moved or copied
+            return os.path.relpath(path, self.output_dir)
+
         summary = {
-            "output_dir": str(self.output_dir),
             "epochs": self.epoch, "global_step": self.global_step,
             "wall_time_s": round(wall_s, 2),
             "stopped_early": self.stopped_early,
             "last_metrics": json_safe({k: v for k, v in last_metrics.items()
                                        if isinstance(v, (int, float, str))}),
-            "latest_checkpoint": str(self.checkpoint_dir / self.LATEST),
-            "best_checkpoint": best["path"] if best else None,
+            "latest_checkpoint": rel(self.checkpoint_dir / self.LATEST),
+            "best_checkpoint": rel(best["path"]) if best else None,
             "best_" + metric_slug(self.topk.monitor_key): best["value"] if best else None,
         }
         if self.is_main_process:
             atomic_write_bytes(self.output_dir / "summary.json",
                                (json.dumps(summary, indent=2) + "\n").encode())
             self.write_summary_figure()
-            print("training summary:\n" + json.dumps(summary, indent=2), file=sys.stdout,
-                  flush=True)
+            print(f"training summary (paths relative to {self.output_dir}):\n"
+                  + json.dumps(summary, indent=2), file=sys.stdout, flush=True)
         return summary
