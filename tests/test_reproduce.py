@@ -29,13 +29,13 @@ TINY = ["--image-size", "32",
         "--set-train", "task.dataset.val_ratio=0.0",
         "--n-demos", "2", "--n-eval", "1", "--heldout", "heldout_1", "--video", "0",
         "--max-pick-time", "1",  # an untrained policy would use its whole budget every episode
-        "--methods", "diffusion_unet,ibc_dfo"]
+        "--methods", "diffusion_unet"]  # every stage once; tabling several methods: test_sim_eval
 
 
-def test_gpu_script_runs_the_pipeline_on_the_cpu_resumes_and_tables_every_method(tmp_path):
+def test_gpu_script_runs_the_pipeline_on_the_cpu_resumes_and_tables_it(tmp_path):
     """scripts/reproduce_gpu.sh (paper profile; DEVICE=cpu here) end to end at a tiny size:
-    demos on the demo seeds -> two image policies -> test-seed evaluations -> one Table I; the
-    second call finds every stage done and only rebuilds the table."""
+    demos on the demo seeds -> the image diffusion policy -> test-seed evaluations -> one Table I;
+    the second call finds every stage done and only rebuilds the table."""
     out = tmp_path / "run"
     env = {**ENV, "DEVICE": "cpu", "WORKERS": "1", "TRAIN_WALL_S": "600"}
     cmd = ["bash", "scripts/reproduce_gpu.sh", "-o", str(out), *TINY]
@@ -43,20 +43,19 @@ def test_gpu_script_runs_the_pipeline_on_the_cpu_resumes_and_tables_every_method
     assert proc.returncode == 0, (proc.stdout[-3000:], proc.stderr[-3000:])
     record = json.loads((out / "reproduce.json").read_text())
     stages = record["stages"]
-    assert set(stages) == {"demos", "train/diffusion_unet", "train/ibc_dfo", "eval/diffusion_unet",
-                           "eval/diffusion_unet_heldout", "eval/ibc_dfo", "eval/ibc_dfo_heldout"}
+    assert set(stages) == {"demos", "train/diffusion_unet", "eval/diffusion_unet",
+                           "eval/diffusion_unet_heldout"}
     assert all(s["runs"][-1]["exit"] == 0 and s["wall_s_total"] > 0 for s in stages.values())
     assert "training.max_wall_s=600" in stages["train/diffusion_unet"]["command"]
-    assert "--seeds test" in stages["eval/ibc_dfo"]["command"]
+    assert "--seeds test" in stages["eval/diffusion_unet"]["command"]
     assert record["cell_version"] >= 2 and record["machine"] and record["profile"] == "paper"
     table = (out / "table" / "table_i.md").read_text()
     heldout = (out / "table_heldout" / "table_i.md").read_text()
-    for name in ("diffusion_unet_image_paper", "ibc_dfo_image_paper"):
-        assert name in table and name in heldout
+    assert "diffusion_unet_image_paper" in table and "diffusion_unet_image_paper" in heldout
     assert all(bird in table for bird in ("chi_1", "chi_2", "chi_3")) and "heldout_1" not in table
     assert "heldout_1" in heldout and "chi_1" not in heldout
     results = json.loads((out / "table" / "results.json").read_text())
-    assert len(results["episodes"]) == 2 * 3 and results["metadata"]["seed_set"] == "test"
+    assert len(results["episodes"]) == 3 and results["metadata"]["seed_set"] == "test"
     assert "[train/diffusion_unet] epoch 0 | step" in proc.stdout  # tqdm redraws stay in the log
     assert all(1_000_000 <= e["seed"] < 2_000_000 for e in results["episodes"])
     assert "\r" not in proc.stdout
@@ -66,7 +65,7 @@ def test_gpu_script_runs_the_pipeline_on_the_cpu_resumes_and_tables_every_method
 
     again = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
     assert again.returncode == 0, again.stderr[-3000:]
-    assert again.stdout.count("skipped:") == 7  # demos, 2 trainings, 4 evaluations
+    assert again.stdout.count("skipped:") == 4  # demos, the training, 2 evaluations
     assert json.loads((out / "reproduce.json").read_text())["stages"] == stages
 
 

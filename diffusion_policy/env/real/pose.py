@@ -12,19 +12,22 @@ import numpy as np
 
 def rotvec_to_matrix(rv) -> np.ndarray:
     """Rodrigues: a rotation vector (axis * angle) to its 3x3 rotation matrix."""
-    rv = np.asarray(rv, dtype=np.float64).reshape(3)
-    angle = float(np.linalg.norm(rv))
+    x, y, z = (float(v) for v in np.asarray(rv, dtype=np.float64).reshape(3))
+    angle = math.sqrt(x * x + y * y + z * z)
     if angle < 1e-12:
         return np.eye(3)
-    k = rv / angle
-    kx = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
-    return np.eye(3) + math.sin(angle) * kx + (1.0 - math.cos(angle)) * (kx @ kx)
+    x, y, z = x / angle, y / angle, z / angle
+    s, c = math.sin(angle), math.cos(angle)
+    v = 1.0 - c  # scalar Rodrigues: this runs several times per 4 ms servo cycle
+    return np.array([[c + x * x * v, x * y * v - z * s, x * z * v + y * s],
+                     [y * x * v + z * s, c + y * y * v, y * z * v - x * s],
+                     [z * x * v - y * s, z * y * v + x * s, c + z * z * v]])
 
 
 def matrix_to_rotvec(r) -> np.ndarray:
     """The rotation vector of a 3x3 rotation matrix (angle in [0, pi])."""
     r = np.asarray(r, dtype=np.float64).reshape(3, 3)
-    cos = max(-1.0, min(1.0, 0.5 * (float(np.trace(r)) - 1.0)))
+    cos = max(-1.0, min(1.0, 0.5 * (float(r[0, 0] + r[1, 1] + r[2, 2]) - 1.0)))
     angle = math.acos(cos)
     if angle < 1e-9:
         return np.zeros(3)
@@ -77,4 +80,6 @@ def pose_trans(a, b) -> np.ndarray:
 
 def pose_inv(a) -> np.ndarray:
     """UR's ``pose_inv``."""
-    return matrix_to_pose(np.linalg.inv(pose_to_matrix(a)))
+    m = pose_to_matrix(a)
+    rt = m[:3, :3].T  # a rigid transform's inverse: (R^T, -R^T t)
+    return np.concatenate([-(rt @ m[:3, 3]), matrix_to_rotvec(rt)])
