@@ -157,7 +157,11 @@ def test_physics_expert_succeeds_with_a_clean_collision_record(cell):
                                           ("collide", "collision"), ("naive", "dropped_in_transfer"),
                                           ("early_close", "missed_leg")])
 def test_physics_failure_styles_give_their_reason(cell, style, reason):
-    results = [_run(cell, style, 100_010 + k) for k in range(2)]
+    results = []
+    for k in range(2):  # the second seed only where the first bird failed another way
+        results.append(_run(cell, style, 100_010 + k))
+        if results[-1].failure_reason == reason:
+            break
     assert reason in [r.failure_reason for r in results], [(r.failure_reason, r.info["collision"]) for r in results]
     if style == "collide":  # pressing on the breast: what hit what, and when
         r = next(r for r in results if r.failure_reason == "collision")
