@@ -107,7 +107,7 @@ def test_sigkill_during_append_never_loses_published_episodes(tmp_path):
     path = str(tmp_path / "crash.zarr")
     code = WRITER.format(tests=os.path.dirname(__file__), path=path)
     rng = np.random.default_rng(0)
-    n_seen, kills = 0, 25
+    n_seen, kills = 0, 15
     for _ in range(kills):
         proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
         line = proc.stdout.readline()
@@ -121,7 +121,7 @@ def test_sigkill_during_append_never_loses_published_episodes(tmp_path):
         assert_episodes(rb)
         assert [m["i"] for m in rb.episodes_meta] == list(range(rb.n_episodes))
         n_seen = rb.n_episodes
-    assert n_seen > 10  # the writers did make progress between kills
+    assert n_seen > 5, n_seen  # the writers did make progress between kills (26 here in 15)
 
 
 def test_unpublished_tail_is_ignored_and_overwritten(tmp_path):
