@@ -101,6 +101,9 @@ RESUME = [*COMMON, *SMALL["diffusion_unet"], "training.num_epochs=3", "training.
           "training.max_val_steps=1"]
 
 
+# Three 2-process launches (~100 s on 2 cores): `make test-all`. The default run keeps the
+# 1-process / 2-process match above and the exact 1-process resume (tests/test_training.py).
+@pytest.mark.slow
 def test_resume_under_ddp_continues_exactly(store, tmp_path):
     """Diffusion draws per-rank noise: only restoring every rank's RNG makes this exact."""
     full, resumed = tmp_path / "full", tmp_path / "resumed"

@@ -214,11 +214,13 @@ def test_controller_process_streams_state_and_stops_cleanly_on_sigterm(tmp_path)
     try:
         t0 = time.monotonic()
         robot.schedule_waypoint([0.6, 0.0, 0.42], t0 + 0.3)
-        for _ in range(8):
-            time.sleep(0.1)
+
+        def arrived():  # ~0.8 s on an idle machine (the 0.3 m/s cap and 0.4 s smoothing)
             robot.keepalive()
-        s = robot.get_state()
-        assert np.allclose(s["robot_eef_pos"], [0.6, 0.0, 0.42], atol=5e-3)
+            time.sleep(0.05)
+            return np.allclose(robot.get_state()["robot_eef_pos"], [0.6, 0.0, 0.42], atol=2e-3)
+
+        assert _wait_for(arrived, 10.0), robot.get_state()["robot_eef_pos"]
         hist = robot.get_state_k(100)
         assert np.all(np.diff(hist["timestamp"]) > 0)
         assert hist["robot_joint_pos"].shape == (100, 6)
@@ -361,7 +363,8 @@ def test_the_scripted_expert_hangs_a_bird_through_the_real_stack_on_the_sim_cell
                            reset_options={"exemplar": "chi_1"})
     sim_info = res.info["sim_info"]
     assert res.stable_grasp and sim_info["success"], sim_info["failure_reason"]
-    assert not res.info["faults"] and res.timing["max_gap_periods"] <= 2.0
+    # at most one period missed (2.0 periods can come out as 2.00000000004)
+    assert not res.info["faults"] and res.timing["max_gap_periods"] <= 2.0 + 1e-6
     cell = make_sim_cell({})
     try:
         ref = HybridController(cell, HybridConfig(max_pick_time_s=15.0)).run_episode(
@@ -912,7 +915,8 @@ def test_demo_recording_flags_a_stopped_robot_program_holds_the_arm_and_r_recove
         held["moved_m"] = float(np.linalg.norm(sim_cell.get_obs(1)["robot_eef_pos"][-1] - p0))
 
     rb = ReplayBuffer.create_empty_zarr(tmp_path / "demos.zarr")
-    keys = ScriptedKeys([(0.2, "c"), (5.0, "r"), (7.0, "c"), (9.0, "s"), (40.0, "q")])
+    # the second episode records 4 s: a loaded machine may take a second or two to recover
+    keys = ScriptedKeys([(0.2, "c"), (5.0, "r"), (7.0, "c"), (11.0, "s"), (40.0, "q")])
     cfg = OmegaConf.create(dict(exemplar="chi_1", operator="tester", robot="sim",
                                 max_episodes=2, cell=dict(control_hz=10.0)))
     sim_cell.reset(seed=0)

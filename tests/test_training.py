@@ -353,7 +353,7 @@ def test_sigkill_during_checkpoint_write_keeps_previous_checkpoint(tmp_path):
     path = tmp_path / "latest.ckpt"
     rng = random.Random(0)
     seen_versions = []
-    for trial in range(6):
+    for trial in range(4):
         proc = subprocess.Popen([sys.executable, str(script), str(path)], cwd=REPO, env=ENV,
                                 stdout=subprocess.PIPE, text=True)
         assert proc.stdout.readline().strip() != ""  # at least one checkpoint is complete

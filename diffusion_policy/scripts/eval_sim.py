@@ -62,7 +62,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--image-size", type=int, default=None,
                    help="square camera size (default: the policy's shape_meta, else 96)")
     p.add_argument("--randomization", default=None, choices=["none", "default", "wide"],
-                   help="per-episode scene variation preset (default: the checkpoint's training cell, "
+                   help="per-episode scene variation level (default: the checkpoint's training cell, "
                         "else 'default'); 'wide' is a stress test beyond the demos' ranges")
     p.add_argument("--perception", default=None, choices=["oracle", "perceived"],
                    help="what the oracle leg keys carry: 'oracle' = the exact points, 'perceived' = a "

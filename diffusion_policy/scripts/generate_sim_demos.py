@@ -221,7 +221,7 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
                    help="comma-separated cameras to record ('' or 'none' for low-dim only)")
     p.add_argument("--image-size", type=int, default=96, help="square image size in pixels")
     p.add_argument("--randomization", default=None, choices=["none", "default", "wide"],
-                   help="per-episode scene variation preset of the cell (default: the cell's, 'default')")
+                   help="per-episode scene variation level of the cell (default: the cell's, 'default')")
     p.add_argument("--perception", default=None, choices=["oracle", "perceived"],
                    help="what the recorded oracle leg keys carry (the expert acts on the truth): 'oracle' = "
                         "the exact points (default), 'perceived' = a keypoint detector's (noise, "

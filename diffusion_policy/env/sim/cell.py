@@ -86,7 +86,7 @@ class SimCellConfig:
     settle_s: float = 0.4  # carcass settling after reset, before t = 0
     contact_force_n: float = 0.5  # pad-leg normal force that counts as touching
     score: dict = field(default_factory=dict)  # ScoreConfig fields: every threshold of the judge
-    randomization: str = "default"  # per-episode scene variation preset: none | default | wide
+    randomization: str = "default"  # per-episode scene variation level: none | default | wide
     randomization_overrides: dict = field(default_factory=dict)  # RandomizationConfig keys, over the preset
     # what the oracle leg keys carry: oracle (exact, the default) | perceived (a keypoint detector's
     # noisy, late, sometimes held points; env/sim/perception.py, docs/perception.md)
