@@ -304,12 +304,12 @@ class RehangConfig:
 
 
 def _trapezoid(dist_m: float, v_max: float, a_max: float, a_stop: float | None):
-    """Peak speed and the three phase times of a rest-to-rest move (speed up at ``a_max``, brake
-    at ``a_stop``, default the same; triangular when too short to reach ``v_max``)."""
+    """Peak speed, the three phase times and the braking rate of a rest-to-rest move (speed up at
+    ``a_max``, brake at ``a_stop``, default the same; triangular when too short for ``v_max``)."""
     a_stop = a_max if a_stop is None else a_stop
     v_peak = min(v_max, float(np.sqrt(2.0 * dist_m * a_max * a_stop / (a_max + a_stop))))
     t_acc, t_dec = v_peak / a_max, v_peak / a_stop
-    return v_peak, t_acc, (dist_m - 0.5 * v_peak * (t_acc + t_dec)) / v_peak, t_dec
+    return v_peak, t_acc, (dist_m - 0.5 * v_peak * (t_acc + t_dec)) / v_peak, t_dec, a_stop
 
 
 def trapezoid_duration(dist_m: float, v_max: float, a_max: float,
@@ -318,7 +318,7 @@ def trapezoid_duration(dist_m: float, v_max: float, a_max: float,
     ``a_stop`` (default ``a_max``); triangular if short."""
     if dist_m <= 0:
         return 0.0
-    _, t_acc, t_cruise, t_dec = _trapezoid(dist_m, v_max, a_max, a_stop)
+    _, t_acc, t_cruise, t_dec, _ = _trapezoid(dist_m, v_max, a_max, a_stop)
     return t_acc + t_cruise + t_dec
 
 
@@ -328,8 +328,7 @@ def trapezoid_progress(t: np.ndarray, dist_m: float, v_max: float, a_max: float,
     t = np.asarray(t, dtype=np.float64)
     if dist_m <= 0:
         return np.zeros_like(t)
-    v_peak, t_acc, t_cruise, t_dec = _trapezoid(dist_m, v_max, a_max, a_stop)
-    a_stop = a_max if a_stop is None else a_stop
+    v_peak, t_acc, t_cruise, t_dec, a_stop = _trapezoid(dist_m, v_max, a_max, a_stop)
     T = t_acc + t_cruise + t_dec
     t = np.clip(t, 0.0, T)
     s = np.where(
