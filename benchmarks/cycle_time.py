@@ -213,7 +213,8 @@ def run_agent(target: str, args) -> tuple[str, list[dict], float]:
                        n_episodes_per_exemplar=args.n, seed_set=args.seeds,
                        seed=args.seed, n_workers=args.workers, progress=False,
                        controller={"max_pick_time_s": args.max_pick_time})
-    agent = runner.agent_spec(target)
+    agent = runner.agent_spec(target, policy_overrides=None if target == "scripted" or str(
+        target).startswith("scripted:") else args.policy_overrides)
     if agent.kind == "scripted" and expert_kwargs(args):
         import dataclasses
 
@@ -368,10 +369,13 @@ def main(argv=None) -> int:
                    help="--real-cell: a real cell config override, repeatable (dotted keys as "
                         "in config/real_cell/ur10e_3cam.yaml, e.g. ur10e.max_speed_mps=0.5): "
                         "what the controller's limits cost")
+    from diffusion_policy.scripts.eval_sim import (add_policy_override_arg, parse_policy_overrides,
+                                                   source_commit)
+
+    add_policy_override_arg(p)
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
-    from diffusion_policy.scripts.eval_sim import source_commit
-
+    args.policy_overrides = parse_policy_overrides(p, args.policy_overrides, args.checkpoint)
     source_commit()  # the code that runs, read before it runs (kept for the results file)
     args.exemplars = [e.strip() for e in args.exemplars.split(",") if e.strip()]
     if args.n < 1 or not args.exemplars:
@@ -463,7 +467,7 @@ def main(argv=None) -> int:
         "expert_pace": args.expert_pace, "expert_grasp_height": args.expert_grasp_height,
         "expert_touchdown_speed_mps": args.expert_touchdown_speed,
         "expert_kwargs": expert_kwargs(args),  # everything the scripted expert was given
-        "real_cell_overrides": args.real_set,
+        "real_cell_overrides": args.real_set, "policy_overrides": args.policy_overrides,
         "targets": {"expert": TARGETS, "learned": LEARNED_TARGETS},
         "finished_at": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
         "results": results, "real_cell": real})

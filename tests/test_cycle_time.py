@@ -181,3 +181,27 @@ def test_a_latched_fault_on_the_real_stack_ends_its_episodes_and_keeps_them(monk
     assert [r["faults"] for r in out] == [[], ["protective_stop"]]  # the third is not run
     assert out[0]["success"] and not out[1]["success"] and out[1]["failure_reason"] == "collision"
     assert "its other 1 episode(s) are not run" in capsys.readouterr().out
+
+
+def test_set_hands_policy_overrides_to_the_checkpoint_only(monkeypatch, tmp_path, capsys):
+    """--set KEY=VALUE (as eval_sim's) reaches the checkpoint's agent spec and not the scripted
+    expert's; a malformed pair, or one without --checkpoint, is a one-line usage error."""
+    import diffusion_policy.env_runner.sim_runner as sim_runner
+
+    seen = []
+
+    def agent_spec(self, policy, policy_overrides=None):
+        seen.append((str(policy), policy_overrides))
+        raise ValueError("stop here")  # main() turns it into exit code 2
+
+    monkeypatch.setattr(sim_runner, "checkpoint_task_info", lambda path: {"cell": {}})
+    monkeypatch.setattr(sim_runner.SimRunner, "agent_spec", agent_spec)
+    argv = ["--n", "1", "--workers", "1", "--no-progress", "--out", str(tmp_path)]
+    assert ct.main(argv + ["--checkpoint", "run.ckpt", "--set", "num_inference_steps=100"]) == 2
+    assert ct.main(argv + ["--expert"]) == 2
+    assert seen == [("run.ckpt", {"num_inference_steps": 100}), ("scripted", None)]
+    for bad in (["--set", "num_inference_steps"], ["--expert", "--set", "horizon=8"]):
+        with pytest.raises(SystemExit) as e:
+            ct.main(argv + bad)
+        assert e.value.code == 2
+        assert "--set" in capsys.readouterr().err.strip().splitlines()[-1]

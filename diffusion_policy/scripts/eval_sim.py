@@ -70,10 +70,7 @@ def parse_args(argv=None) -> argparse.Namespace:
                         "docs/perception.md); default: the checkpoint's training cell, else 'oracle'")
     p.add_argument("--max-pick-time", type=float, default=None, metavar="S",
                    help="pick-phase budget in cell seconds before 'timeout' (controller default 30)")
-    p.add_argument("--set", dest="policy_overrides", action="append", default=[],
-                   metavar="KEY=VALUE",
-                   help="replace a key of the checkpoint's policy config at load (repeatable; "
-                        "YAML values), e.g. --set n_action_steps=4 --set num_inference_steps=8")
+    add_policy_override_arg(p)
     p.add_argument("--inference", default="auto", choices=["auto", "plain", "float32", "bfloat16", "float16"],
                    help="how the loaded policy runs on a CPU: auto = oneDNN-packed float32 convolutions "
                         "where torch has oneDNN; plain = the modules' own calls; bfloat16/float16 = "
@@ -85,17 +82,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--cell-factory", default=None, help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     check_episode_args(p, args)
-    overrides = {}
-    for item in args.policy_overrides:
-        key, eq, value = item.partition("=")
-        if not eq or not key.strip():
-            p.error(f"--set {item!r}: use KEY=VALUE, e.g. --set n_action_steps=4")
-        import yaml
-
-        overrides[key.strip()] = yaml.safe_load(value)
-    if overrides and args.checkpoint is None:
-        p.error("--set changes a checkpoint's policy config; it needs --checkpoint")
-    args.policy_overrides = overrides
+    args.policy_overrides = parse_policy_overrides(p, args.policy_overrides, args.checkpoint)
     if args.policy is not None:
         from diffusion_policy.env_runner.sim_runner import expert_styles
 
@@ -118,6 +105,30 @@ def parse_args(argv=None) -> argparse.Namespace:
     except ValueError as e:
         p.error(str(e))
     return args
+
+
+def add_policy_override_arg(p: argparse.ArgumentParser) -> None:
+    """``--set KEY=VALUE``: replace a key of a checkpoint's saved policy config at load."""
+    p.add_argument("--set", dest="policy_overrides", action="append", default=[],
+                   metavar="KEY=VALUE",
+                   help="replace a key of the checkpoint's policy config at load (repeatable; "
+                        "YAML values), e.g. --set n_action_steps=4 --set num_inference_steps=8")
+
+
+def parse_policy_overrides(p: argparse.ArgumentParser, items, checkpoint) -> dict:
+    """``--set`` pairs as ``{key: YAML value}``; a malformed pair, or one without a checkpoint,
+    is a one-line parser error."""
+    overrides = {}
+    for item in items:
+        key, eq, value = item.partition("=")
+        if not eq or not key.strip():
+            p.error(f"--set {item!r}: use KEY=VALUE, e.g. --set n_action_steps=4")
+        import yaml
+
+        overrides[key.strip()] = yaml.safe_load(value)
+    if overrides and checkpoint is None:
+        p.error("--set changes a checkpoint's policy config; it needs --checkpoint")
+    return overrides
 
 
 def git_commit(where: Path) -> str | None:
