@@ -83,6 +83,16 @@ def pick_phases(actions: np.ndarray, dt: float, near_m: float) -> dict[str, floa
     return {"approach": i_near * dt, "descent": (i_close - i_near) * dt, "close": (n - i_close) * dt}
 
 
+def close_targets(actions: np.ndarray) -> dict[str, float]:
+    """The commanded TCP height while the jaws close (first close command to the stable grasp):
+    its mean and its standard deviation (m). Where the pads bite is where the arm holds then, so
+    a policy whose height jitters or sits high there grasps above the hocks."""
+    a = np.asarray(actions, dtype=np.float64)
+    closed = np.nonzero(np.any(a[:, 3:5] > 0.5, axis=1))[0]
+    z = a[int(closed[0]) if len(closed) else len(a) - 1:, 2]
+    return {"close_z_m": float(z.mean()), "close_z_std_m": float(z.std())}
+
+
 def rehang_phases(grasp_pos, rehang_cfg, traj=None) -> dict[str, float]:
     """Lift / transfer / hook / release / withdraw durations (s) of the scripted rehang."""
     from diffusion_policy.action import RehangTrajectory
@@ -115,6 +125,7 @@ def episode_timing(record: dict, actions: np.ndarray, dt: float, rehang_cfg, nea
            "pads_above_hock_m": ((record.get("info") or {}).get("pads_above_hock_m") or {})}
     if out["stable_grasp"] and record.get("grasp_pos") is not None and len(actions):
         out.update(pick_phases(actions, dt, near_m))
+        out.update(close_targets(actions))
         from diffusion_policy.action import RehangTrajectory
 
         traj = RehangTrajectory(record["grasp_pos"], rehang_cfg)  # planned once (timed: ~1 s)
@@ -156,6 +167,9 @@ def summarize(timings: list[dict]) -> dict:
         for p in PICK_PHASES + REHANG_PHASES + AFTER_PHASES:
             v = np.array([t[p] for t in ok])
             row[f"median_{p}_s"] = float(np.median(v)) if len(v) else None
+        for key in ("close_z_m", "close_z_std_m"):  # every grasp, held or dropped
+            v = [t[key] for t in ts if key in t]
+            row[f"median_{key}"] = float(np.median(v)) if v else None
         for key in ("joint_speed_frac", "joint_accel_frac"):  # every rehang played, not only wins
             v = [t[key] for t in ts if key in t]
             row[f"max_{key}"] = float(max(v)) if v else None
@@ -433,6 +447,12 @@ def main(argv=None) -> int:
         bins = r["summary"]["all"]["by_pads_above_hock"]
         print(f"{name}: success by how far above its hock's centre the pads closed (worse leg): "
               + ", ".join(f"{k} {b['success']}/{b['n']}" for k, b in bins.items()))
+    for name, r in results.items():
+        for ex, s in r["summary"].items():
+            if ex != "all" and s.get("median_close_z_m") is not None:
+                print(f"{name}: {ex} commanded TCP height while the jaws close: median "
+                      f"{1e3 * s['median_close_z_m']:.1f} mm, its spread (std) "
+                      f"{1e3 * s['median_close_z_std_m']:.2f} mm")
     for line in verdicts(results):
         print(line)
     if real is not None:

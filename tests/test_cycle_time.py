@@ -31,6 +31,18 @@ def test_pick_phases_split_at_the_circle_and_the_first_close():
     assert ct.pick_phases(a, 0.1, 0.03)["approach"] == pytest.approx(0.7)
 
 
+def test_close_targets_are_the_commanded_heights_from_the_first_close_on():
+    a = _pick(grasp=(0.8, 0.05, 0.02))
+    a[-2, 2] = 0.024  # one jittered target while the jaws close
+    ct_ = ct.close_targets(a)
+    z = [0.02, 0.024, 0.02]
+    assert ct_ == pytest.approx({"close_z_m": np.mean(z), "close_z_std_m": np.std(z)})
+    s = ct.summarize([{**ct.episode_timing(
+        {"exemplar": "chi_1", "seed": 1, "success": False, "stable_grasp": True, "pick_time_s": 1.2,
+         "grasp_pos": [0.8, 0.05, 0.02]}, a, 0.1, RehangConfig(), 0.03)}])
+    assert s["chi_1"]["median_close_z_m"] == pytest.approx(np.mean(z))  # dropped grasps count
+
+
 def test_rehang_phases_add_up_to_the_trajectory():
     cfg = RehangConfig()
     traj = RehangTrajectory((0.8, 0.0, 0.03), cfg)
