@@ -2,12 +2,15 @@
 checkpoint: per exemplar the median and p90 of pick time, rehang time and cycle time (first action
 to the release at the shackle, the paper's definition), success, and the time of each phase
 (approach, descent, close, lift, transfer, hook; release and withdraw after the cycle) as a
-stacked bar PNG. Prints the cycle-time targets with PASS/FAIL (the expert's: median <= 5 s, p90 <= 6 s,
-success >= 95 %; a learned policy's: median <= 6 s at >= 90 %); never gates CI.
+stacked bar PNG, and the TCP height each agent commands while the jaws close (median and spread
+per bird: where a learned grasp's height is lost). Prints the cycle-time targets with PASS/FAIL
+(the expert's: median <= 5 s, p90 <= 6 s, success >= 95 %; a learned policy's: median <= 6 s at
+>= 90 %); never gates CI.
 
     python benchmarks/cycle_time.py --out data/outputs/cycle_time                       # expert, test seeds
     python benchmarks/cycle_time.py --checkpoint <run>/checkpoints/latest.ckpt --expert --n 50 --out ...
     python benchmarks/cycle_time.py --real-cell 5 --n 5 --out ...   # also on the real stack (sim hardware)
+    python benchmarks/cycle_time.py --checkpoint ... --set num_inference_steps=100 ...  # a saved policy key replaced
 
 Phases, from the executed commands (the same definition for any agent):
 - approach: first action until the commanded TCP is within ``--near-m`` (3 cm) of the grasp point
