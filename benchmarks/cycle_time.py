@@ -219,7 +219,8 @@ def run_agent(target: str, args) -> tuple[str, list[dict], float]:
     from tqdm import tqdm
 
     cell = args.cell_cfg
-    if target != "scripted" and not str(target).startswith("scripted:"):
+    checkpoint = target != "scripted" and not str(target).startswith("scripted:")
+    if checkpoint:
         from omegaconf import OmegaConf
 
         from diffusion_policy.env_runner.sim_runner import checkpoint_task_info
@@ -230,8 +231,7 @@ def run_agent(target: str, args) -> tuple[str, list[dict], float]:
                        n_episodes_per_exemplar=args.n, seed_set=args.seeds,
                        seed=args.seed, n_workers=args.workers, progress=False,
                        controller={"max_pick_time_s": args.max_pick_time})
-    agent = runner.agent_spec(target, policy_overrides=None if target == "scripted" or str(
-        target).startswith("scripted:") else args.policy_overrides)
+    agent = runner.agent_spec(target, policy_overrides=args.policy_overrides if checkpoint else None)
     if agent.kind == "scripted" and expert_kwargs(args):
         import dataclasses
 
