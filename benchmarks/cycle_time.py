@@ -53,11 +53,17 @@ TARGETS = {"median_cycle_s": 5.0, "p90_cycle_s": 6.0, "success": 0.95}
 LEARNED_TARGETS = {"median_cycle_s": 6.0, "success": 0.90}
 
 
+def is_scripted(target) -> bool:
+    """Whether a target names the scripted expert (``scripted`` or ``scripted:<style>``) rather
+    than a checkpoint."""
+    return target == "scripted" or str(target).startswith("scripted:")
+
+
 def verdicts(results: dict) -> list[str]:
     """One PASS/FAIL line per agent against its targets (expert or learned), per exemplar."""
     lines = []
     for name, r in results.items():
-        expert = r["target"] == "scripted" or str(r["target"]).startswith("scripted:")
+        expert = is_scripted(r["target"])
         t = TARGETS if expert else LEARNED_TARGETS
         rows = [s for ex, s in r["summary"].items() if ex != "all"]
         ok = [s["median_cycle_s"] is not None and s["median_cycle_s"] <= t["median_cycle_s"]
@@ -219,7 +225,7 @@ def run_agent(target: str, args) -> tuple[str, list[dict], float]:
     from tqdm import tqdm
 
     cell = args.cell_cfg
-    checkpoint = target != "scripted" and not str(target).startswith("scripted:")
+    checkpoint = not is_scripted(target)
     if checkpoint:
         from omegaconf import OmegaConf
 
