@@ -431,6 +431,60 @@ def test_camera_stall_flags_the_episode(sim_cell):
     assert not sim_cell.info()["flagged"], sim_cell.info()["faults"]
 
 
+def test_a_sim_arm_trailing_its_targets_on_a_slow_host_is_late_not_blocked():
+    """Physics slower than the wall clock (a busy host) leaves the sim arm behind the controller's
+    wall-clock targets by more than ``tracking_stop_m`` while it still moves at full speed: no
+    protective stop. A target the arm cannot get nearer to (through the table) stops it."""
+    import queue
+
+    from diffusion_policy.common.shm_ring import SharedCommandQueue
+    from diffusion_policy.env.real.sim_hardware import (SIM_CMD_SPECS, SIM_TRUTH_SPECS,
+                                                        SimHardwareConfig, _SimServer)
+    from diffusion_policy.env.real.ur10e_controller import SIM_STATE_SPECS, SIM_TARGET_SPECS
+
+    rings = [SharedRing.create(SIM_TARGET_SPECS, 64), SharedRing.create(SIM_STATE_SPECS, 16),
+             SharedRing.create(SIM_TRUTH_SPECS, 16)]
+    commands = SharedCommandQueue.create(SIM_CMD_SPECS, 8)
+    cfg = SimHardwareConfig(cell={"exemplar": "chi_1", "cameras": []})
+    server = _SimServer(cfg, rings[0], rings[1], {}, commands, queue.Queue(), rings[2])
+
+    def target(pos):
+        rings[0].put({"pos": np.asarray(pos, np.float64), "timestamp": 0.0, "unlock_seq": 0,
+                      "restart_seq": 0})
+
+    def tcp():
+        return server.cell.get_obs()["robot_eef_pos"][-1].astype(np.float64)
+
+    try:
+        home, dt = tcp(), server.cell.control_dt_s
+        # the controller streams a 0.25 m/s line in wall time; the host steps the physics 4x
+        # slower than real time, so each sim step finds the target 4 control periods further on
+        gaps, step_s = [], 4 * dt
+        for k in range(1, 13):
+            goal = home + np.array([0.0, -min(0.25 * step_s * k, 0.3), 0.0])
+            target(goal)
+            server.step()
+            gaps.append(float(np.linalg.norm(goal - tcp())))
+        assert max(gaps) > cfg.tracking_stop_m  # the old rule (gap alone) would have stopped here
+        for _ in range(20):  # the line ends: the late arm catches up
+            server.step()
+        assert server.protective_since is None, "a late arm was taken for a blocked one"
+        assert np.linalg.norm(goal - tcp()) < 0.02
+        # through the table: the arm goes down until the table holds it, then stops
+        target(tcp() + np.array([0.0, 0.0, -0.5]))
+        n = 0
+        while server.protective_since is None and n < 60:
+            server.step()
+            n += 1
+        assert server.protective_since is not None, "a blocked arm did not protective-stop"
+        assert n * dt >= cfg.blocked_after_s
+        assert tcp()[2] > 0.0  # held above the table, where it stopped
+    finally:
+        server.close()
+        for r in [*rings, commands]:
+            r.close()
+
+
 def test_protective_stop_is_flagged_and_recovered_on_request(sim_cell):
     from diffusion_policy.env.real.real_cell import FAULT_PROTECTIVE_STOP, CellNotReady
 
@@ -650,7 +704,7 @@ def test_eval_real_on_sim_runs_one_labelled_trial_from_a_trained_checkpoint(demo
     rows = [json.loads(x) for x in (out / "trials.jsonl").read_text().splitlines()]
     assert len(rows) == 1
     r = rows[0]
-    assert r["failure_reason"] == "one_leg_only", (r, proc.stdout[-3000:])  # the operator's label
+    assert r["failure_reason"] == "one_leg_only", (r["faults"], r, proc.stdout[-3000:])  # operator label
     assert r["success"] is False
     assert r["label_source"] == "operator" and r["robot"] == "sim" and r["n_pick_steps"] > 0
     t = r["timing"]  # timed execution: its gaps and latencies are logged per trial

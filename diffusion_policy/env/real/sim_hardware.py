@@ -49,7 +49,13 @@ class SimHardwareConfig:
     seed: int = 0
     jaw_safe_state: str = "HOLD"
     jaw_watchdog_ms: int = 500
-    tracking_stop_m: float = 0.15  # target this far from the TCP: the arm is blocked -> stop
+    # the arm is blocked (-> protective stop) when its target stays this far from the TCP while
+    # the TCP moves slower than blocked_speed_mps, for blocked_after_s, all in sim time. A sim
+    # that runs slower than the wall clock (a busy host) trails its wall-clock targets by more
+    # than tracking_stop_m while it still moves at full speed: that arm is late, not blocked.
+    tracking_stop_m: float = 0.15
+    blocked_speed_mps: float = 0.05
+    blocked_after_s: float = 0.3
     unlock_delay_s: float = 5.0  # as the UR controller: no unlock before 5 s
     # rendering runs at the sim control rate and slows down on a busy machine: a sim camera
     # counts as stalled only after this long without a frame
@@ -57,7 +63,11 @@ class SimHardwareConfig:
 
     @classmethod
     def from_dict(cls, d: dict | None) -> "SimHardwareConfig":
-        return dataclass_from_dict(cls, d, "sim_hardware config")
+        cfg = dataclass_from_dict(cls, d, "sim_hardware config")
+        if min(cfg.tracking_stop_m, cfg.blocked_speed_mps, cfg.blocked_after_s) <= 0:
+            raise ValueError("sim_hardware: tracking_stop_m, blocked_speed_mps and blocked_after_s "
+                             "must be > 0 (defaults 0.15 m, 0.05 m/s, 0.3 s)")
+        return cfg
 
 
 @dataclass(frozen=True)
@@ -100,6 +110,8 @@ class _SimServer:
         self.program_running = True  # the sim arm's "control script": stopped, it holds still
         self.unlock_seq = self.restart_seq = 0
         self.target = self.cell.get_obs()["robot_eef_pos"][-1].astype(np.float64)
+        self.last_eef: np.ndarray | None = None
+        self.blocked_s = 0.0  # sim time the arm has been far from its target and not moving
         self.wall0 = time.monotonic() - self.cell.now()
         self.frame_index = 0
         self.max_lag_s = 0.0
@@ -145,6 +157,7 @@ class _SimServer:
                 self.wall0 = time.monotonic() - self.cell.now()
                 self.protective_since = None
                 self.program_running = True
+                self.last_eef, self.blocked_s = None, 0.0
                 self.publish()
                 self.replies.put(("reset", {"exemplar": self.cell.exemplar}))
             elif code == SIM_PULL_CABLE:
@@ -176,6 +189,21 @@ class _SimServer:
             self.protective_since = time.monotonic()
             log.warning("sim UR10e: protective stop (%s)", why)
 
+    def _check_blocked(self, eef: np.ndarray) -> None:
+        """Protective stop where the arm cannot follow its target (see ``tracking_stop_m``)."""
+        dt = self.cell.control_dt_s
+        gap = float(np.linalg.norm(self.target - eef))
+        moved = np.inf if self.last_eef is None else float(np.linalg.norm(eef - self.last_eef))
+        self.last_eef = eef
+        if self.protective_since is not None or gap <= self.cfg.tracking_stop_m or \
+                moved >= self.cfg.blocked_speed_mps * dt:
+            self.blocked_s = 0.0
+            return
+        self.blocked_s += dt
+        if self.blocked_s >= self.cfg.blocked_after_s - 1e-9:
+            self._protective_stop(f"target {np.round(self.target, 3)} is {gap:.2f} m from the "
+                                  f"TCP, which has barely moved for {self.blocked_s:.1f} s")
+
     def step(self) -> None:
         if self.targets.count:
             t = self.targets.get_last()
@@ -190,11 +218,8 @@ class _SimServer:
                     self.program_running = True  # a re-uploaded script
             if self.protective_since is None and self.program_running:
                 self.target = t["pos"].astype(np.float64)
-        eef = self.cell.get_obs()["robot_eef_pos"][-1]
-        if self.protective_since is None and np.linalg.norm(self.target - eef) > \
-                self.cfg.tracking_stop_m:
-            self._protective_stop(f"target {np.round(self.target, 3)} is "
-                                  f"{np.linalg.norm(self.target - eef):.2f} m from the TCP")
+        eef = self.cell.get_obs()["robot_eef_pos"][-1].astype(np.float64)
+        self._check_blocked(eef)
         if self.protective_since is not None or not self.program_running:
             self.target = eef.astype(np.float64)  # brakes applied where it is
         action = np.concatenate([self.target, self.arduino.valves()]).astype(np.float64)
