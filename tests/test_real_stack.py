@@ -485,6 +485,15 @@ def test_a_sim_arm_trailing_its_targets_on_a_slow_host_is_late_not_blocked():
             r.close()
 
 
+def test_a_sim_that_fell_behind_the_wall_clock_says_so_in_one_line():
+    from diffusion_policy.env.real.sim_hardware import slip_line
+
+    assert slip_line({"realtime_slip_s": 0.2, "sim_time_s": 9.0}) is None  # a scheduling blip
+    assert slip_line(None) is None and slip_line({}) is None  # a real robot has no such info
+    line = slip_line({"realtime_slip_s": 23.0, "sim_time_s": 16.0})
+    assert "23.0 s behind the wall clock in 16.0 s of sim time" in line and "\n" not in line
+
+
 def test_protective_stop_is_flagged_and_recovered_on_request(sim_cell):
     from diffusion_policy.env.real.real_cell import FAULT_PROTECTIVE_STOP, CellNotReady
 
@@ -711,6 +720,8 @@ def test_eval_real_on_sim_runs_one_labelled_trial_from_a_trained_checkpoint(demo
     assert t["n_chunks"] >= 1 and t["inference_p50_s"] > 0 and t["obs_to_action_p50_s"] > 0
     assert t["max_gap_periods"] >= 0 and r["max_target_gap_s"] is not None
     assert "Table I" in proc.stdout and "one_leg_only" in proc.stdout
+    if r["sim_info"]["realtime_slip_s"] > 0.5:  # a busy host: the operator is told
+        assert "behind the wall clock" in proc.stderr  # the status lines
     assert (out / "table_i.txt").exists() and (out / "results.json").exists()
     video = out / "videos" / "trial000_eye_in_hand_rgb.mp4"
     assert video.exists() and video.stat().st_size > 0

@@ -197,6 +197,7 @@ def run(cfg: DictConfig) -> int:
     from diffusion_policy.control.policy_agent import PolicyAgent
     from diffusion_policy.env.real.keyboard import Command
     from diffusion_policy.env.real.real_cell import ROBOT_FAULTS, CellNotReady, RealCell
+    from diffusion_policy.env.real.sim_hardware import slip_line
 
     shutdown_signals_as_keyboard_interrupt()
     torch.set_num_threads(max(1, min(4, os.cpu_count() or 1)))
@@ -271,6 +272,9 @@ def run(cfg: DictConfig) -> int:
                 status.say(f"  timing: longest pause between targets {t['max_gap_periods']:.1f} "
                            f"control periods, inference p50 {1e3 * t['inference_p50_s']:.0f} ms, "
                            f"observation -> action p50 {1e3 * t['obs_to_action_p50_s']:.0f} ms")
+            lag = slip_line(row.get("sim_info")) if cfg.robot == "sim" else None
+            if lag:
+                status.say("  " + lag)
     except KeyboardInterrupt:
         status.say("interrupted: stopping (logged trials are kept)")
     finally:

@@ -281,6 +281,19 @@ class WithGroundTruth:
         return self.agent.act(seen)
 
 
+def slip_line(sim_info: dict | None, min_slip_s: float = 0.5) -> str | None:
+    """One line for the operator where the simulated hardware fell behind the wall clock during
+    an episode (``realtime_slip_s`` of its info, past ``min_slip_s``), else None: its arm then
+    trailed the controller's targets, and the episode's times are not a robot's."""
+    slip = (sim_info or {}).get("realtime_slip_s")
+    if slip is None or not slip > min_slip_s:
+        return None
+    sim_s = (sim_info or {}).get("sim_time_s")
+    of = f" in {sim_s:.1f} s of sim time" if sim_s else ""
+    return (f"sim hardware: the physics fell {slip:.1f} s behind the wall clock{of} (a busy "
+            f"host): the arm trailed its targets, and these times are not a robot's")
+
+
 def _plain(x):
     """JSON-friendly copy of an info dict (numpy scalars/arrays to Python)."""
     if isinstance(x, dict):
