@@ -713,7 +713,8 @@ def test_eval_real_on_sim_runs_one_labelled_trial_from_a_trained_checkpoint(demo
     rows = [json.loads(x) for x in (out / "trials.jsonl").read_text().splitlines()]
     assert len(rows) == 1
     r = rows[0]
-    assert r["failure_reason"] == "one_leg_only", (r["faults"], r, proc.stdout[-3000:])  # operator label
+    # the operator's label; where it is not, the faults and the status lines (stderr) say why
+    assert r["failure_reason"] == "one_leg_only", (r["faults"], proc.stderr[-3000:])
     assert r["success"] is False
     assert r["label_source"] == "operator" and r["robot"] == "sim" and r["n_pick_steps"] > 0
     t = r["timing"]  # timed execution: its gaps and latencies are logged per trial

@@ -221,7 +221,7 @@ class _SimServer:
         eef = self.cell.get_obs()["robot_eef_pos"][-1].astype(np.float64)
         self._check_blocked(eef)
         if self.protective_since is not None or not self.program_running:
-            self.target = eef.astype(np.float64)  # brakes applied where it is
+            self.target = eef.copy()  # brakes applied where it is
         action = np.concatenate([self.target, self.arduino.valves()]).astype(np.float64)
         self.cell.exec_actions(action[None], np.array([self.cell.now() + self.cell.control_dt_s]))
         self.publish()
@@ -285,10 +285,11 @@ def slip_line(sim_info: dict | None, min_slip_s: float = 0.5) -> str | None:
     """One line for the operator where the simulated hardware fell behind the wall clock during
     an episode (``realtime_slip_s`` of its info, past ``min_slip_s``), else None: its arm then
     trailed the controller's targets, and the episode's times are not a robot's."""
-    slip = (sim_info or {}).get("realtime_slip_s")
+    info = sim_info or {}
+    slip = info.get("realtime_slip_s")
     if slip is None or not slip > min_slip_s:
         return None
-    sim_s = (sim_info or {}).get("sim_time_s")
+    sim_s = info.get("sim_time_s")
     of = f" in {sim_s:.1f} s of sim time" if sim_s else ""
     return (f"sim hardware: the physics fell {slip:.1f} s behind the wall clock{of} (a busy "
             f"host): the arm trailed its targets, and these times are not a robot's")
