@@ -19,13 +19,27 @@ $(VENV)/.installed: setup.py
 
 install: $(VENV)/.installed
 
-# Default suite: everything not marked slow (17.6 min on a fresh clone, 2 cores, AMD EPYC Zen 1).
+# The suite runs in two phases. First every test without wall-clock deadlines, TEST_WORKERS at a
+# time (pytest-xdist, one test file per worker; TEST_WORKERS=0 runs them in this process). Then the
+# `realtime` tests (device loops, the real stack on simulated hardware: see pytest.ini) alone, as
+# that stack runs alone on its robot PC: beside a busy worker their fakes miss deadlines the way
+# the real devices would. Both phases always run; the exit status is non-zero if either failed.
+TEST_WORKERS ?= 2
+PYTEST := WANDB_MODE=disabled $(BIN)/python -m pytest -q
+define run_suite
+	rc=0; \
+	$(PYTEST) -m "$(1)not realtime" -n $(TEST_WORKERS) --dist loadfile tests || rc=$$?; \
+	$(PYTEST) -m "$(1)realtime" tests || rc=$$?; \
+	exit $$rc
+endef
+
+# Default suite: everything not marked slow.
 test: install system-deps
-	WANDB_MODE=disabled $(BIN)/python -m pytest -q -m "not slow" tests
+	$(call run_suite,not slow and )
 
 # Everything, slow end-to-end runs included.
 test-all: install system-deps
-	WANDB_MODE=disabled $(BIN)/python -m pytest -q tests
+	$(call run_suite,)
 
 bench: install
 	$(BIN)/python benchmarks/bench_replay_buffer.py

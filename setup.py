@@ -49,6 +49,7 @@ EXTRAS = {
     "dev": [
         "pytest>=8",
         "pytest-timeout>=2.3",
+        "pytest-xdist>=3.5",
         "pyserial>=3.5",
     ],
 }

@@ -12,6 +12,8 @@ import pytest
 
 from diffusion_policy.env.real.fake_arduino import JawProtocol
 
+pytestmark = pytest.mark.realtime  # wall-clock deadlines: `make test` runs these alone (pytest.ini)
+
 FIRMWARE = Path(__file__).resolve().parents[1] / "firmware" / "jaw_valves"
 TEST_DIR = FIRMWARE / "test"
 GXX = shutil.which("g++")

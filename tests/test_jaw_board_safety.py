@@ -11,6 +11,8 @@ from diffusion_policy.env.real.jaws import BAUDRATE, RESET_BAUDRATES, SerialJaws
 
 from test_real_devices import _wait
 
+pytestmark = pytest.mark.realtime  # wall-clock deadlines: `make test` runs these alone (pytest.ini)
+
 FAST = dict(ack_timeout_s=0.05, retries=2, heartbeat_s=0.05, link_timeout_s=0.3, reconnect_s=0.05)
 
 

@@ -15,6 +15,8 @@ import pytest
 
 from diffusion_policy.env.real.process_utils import RateLimitedLog, set_realtime_priority
 
+pytestmark = pytest.mark.realtime  # wall-clock deadlines: `make test` runs these alone (pytest.ini)
+
 NOT_PERMITTED = ("not permitted (needs CAP_SYS_NICE or rtprio in /etc/security/limits.conf): "
                  "running at normal priority")
 needs_sched = pytest.mark.skipif(not hasattr(os, "sched_setscheduler"), reason="Linux scheduler")

@@ -14,6 +14,8 @@ import pytest
 from diffusion_policy.env.real.fake_arduino import FakeArduino
 from diffusion_policy.env.real.jaws import (JawDevice, JawError, JawFault, SerialJaws, find_port)
 
+pytestmark = pytest.mark.realtime  # wall-clock deadlines: `make test` runs these alone (pytest.ini)
+
 FAST = dict(ack_timeout_s=0.05, retries=2, heartbeat_s=0.05, link_timeout_s=0.3, reconnect_s=0.05)
 
 

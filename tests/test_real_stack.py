@@ -22,6 +22,8 @@ from diffusion_policy.env.real.ur10e_controller import (
 from fake_ur_loop import (KEEPALIVE, NO_CMDS, START, _cmds, loop_factory,  # noqa: F401
                           run_cycles, servo_calls)
 
+pytestmark = pytest.mark.realtime  # wall-clock deadlines: `make test` runs these alone (pytest.ini)
+
 
 # ------------------------------------------------------------------------------------------------
 # ur_rtde fake is faithful to the library it stands for

@@ -8,6 +8,8 @@ import pytest
 from diffusion_policy.common.shm_ring import (FieldSpec, QueueFull, RingOverrun, SharedCommandQueue,
                                               SharedRing, make_specs)
 
+pytestmark = pytest.mark.realtime  # wall-clock deadlines: `make test` runs these alone (pytest.ini)
+
 SPECS = make_specs({"index": np.int64(0), "block": np.zeros((64, 64), np.float32),
                     "timestamp": 0.0})
 CTX = mp.get_context("spawn")

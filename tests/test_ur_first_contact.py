@@ -20,6 +20,8 @@ from diffusion_policy.env.real.ur10e_controller import (
 
 from fake_ur_loop import KEEPALIVE, START, _cmds, loop_factory, run_cycles, servo_calls  # noqa: F401
 
+pytestmark = pytest.mark.realtime  # wall-clock deadlines: `make test` runs these alone (pytest.ini)
+
 TOOL = (0.0, 0.0, 0.20, 0.0, 0.0, 0.0)
 DOWN = (math.pi, 0.0, 0.0)
 HOME_TCP = (0.62, 0.0, 0.30, *DOWN)
