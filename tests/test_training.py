@@ -285,6 +285,34 @@ def test_load_policy_predicts_exactly_what_training_ended_with(stores, tmp_path)
         load_policy(ckpt.path, overrides={"num_inference_stepz": 2})
 
 
+def test_num_threads_sets_the_training_process_threads_and_refuses_zero(stores, tmp_path):
+    """training.num_threads=1: torch runs the training on one CPU thread (a 2-core machine shared
+    with another job); 0 is one clear error naming the key."""
+    from hydra import compose, initialize_config_dir
+
+    from diffusion_policy.workspace.train_workspace import TrainingConfigError, TrainWorkspace
+
+    overrides = [f"task.dataset_path={stores['lowdim']}", *COMMON, *SMALL["diffusion_unet"],
+                 "training.num_epochs=1", "training.max_train_steps=1", "logging.mode=disabled"]
+    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
+        default = compose(config_name="train_diffusion_unet_lowdim", overrides=overrides)
+        one = compose(config_name="train_diffusion_unet_lowdim",
+                      overrides=[*overrides, "training.num_threads=1"])
+        zero = compose(config_name="train_diffusion_unet_lowdim",
+                       overrides=[*overrides, "training.num_threads=0"])
+    assert default.training.num_threads is None  # torch's default unless asked
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        with pytest.raises(TrainingConfigError, match=r"training.num_threads is 0; use a whole"):
+            TrainWorkspace(zero, output_dir=tmp_path / "zero").run()
+        assert torch.get_num_threads() == 2
+        TrainWorkspace(one, output_dir=tmp_path / "one").run()
+        assert torch.get_num_threads() == 1
+    finally:
+        torch.set_num_threads(threads)
+
+
 def test_resume_continues_step_count_and_loss_curve_exactly(stores, tmp_path):
     args = ("train_diffusion_unet_lowdim", stores["lowdim"])
     full, resumed = tmp_path / "full", tmp_path / "resumed"

@@ -53,6 +53,7 @@ training:
   progress: true            # tqdm bars
   mixed_precision: "no"     # no | bf16 | fp16: autocast on CUDA through accelerate (refused on CPU)
   gemm_conv_grad: auto      # auto | true | false: GEMM convolution weight gradients (CPU only; same math)
+  num_threads: null         # torch CPU threads (null: one per core); 1 beside another job on 2 cores
   ddp_timeout_s: 1800       # multi-process runs: how long ranks wait on rank 0 (validation, rollouts)
   ddp_find_unused_parameters: false  # true if a policy has parameters its loss does not use
 

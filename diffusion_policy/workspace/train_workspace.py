@@ -590,9 +590,22 @@ class TrainWorkspace:
                        "(recorded in the store) apply to rollouts and evaluation")
 
     # ------------------------------------------------------------------ run
+    def set_num_threads(self, n) -> None:
+        """``training.num_threads``: torch's CPU threads in this process (null: torch's default,
+        one per core). On a 2-core machine shared with another job, 1: two torch threads on a busy
+        core ran the low-dim training about 10x slower there."""
+        if n is None:
+            return
+        if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+            raise TrainingConfigError(f"training.num_threads is {n!r}; use a whole number >= 1, "
+                                      f"or null for torch's default (one thread per core)")
+        torch.set_num_threads(n)
+        self.print(f"torch CPU threads: {n} (training.num_threads)")
+
     def run(self) -> dict:
         cfg, t = self.cfg, self.cfg.training
         started = time.monotonic()
+        self.set_num_threads(t.get("num_threads"))
         seed_everything(int(t.seed))
         self.dataloader_generator.manual_seed(int(t.seed))
 
