@@ -272,7 +272,7 @@ def run(cfg: DictConfig) -> int:
                 status.say(f"  timing: longest pause between targets {t['max_gap_periods']:.1f} "
                            f"control periods, inference p50 {1e3 * t['inference_p50_s']:.0f} ms, "
                            f"observation -> action p50 {1e3 * t['obs_to_action_p50_s']:.0f} ms")
-            lag = slip_line(row.get("sim_info")) if cfg.robot == "sim" else None
+            lag = slip_line(row.get("sim_info"))  # None on a real robot: no sim info
             if lag:
                 status.say("  " + lag)
     except KeyboardInterrupt:
