@@ -55,12 +55,18 @@ clean-venv:
 #   python -m diffusion_policy.scripts.generate_sim_demos --n 50 -o data/demos/chicken_sim.zarr
 #   python train.py --config-name=train_diffusion_unet_image task.dataset_path=data/demos/chicken_sim.zarr
 #   python eval_sim.py --checkpoint data/outputs/<date>/<time>_train_diffusion_unet_image_chicken_sim_image/checkpoints/latest.ckpt --n 50
-QS_DEMOS ?= 50
-QS_STORE ?= data/demos/quickstart_lowdim.zarr
-QS_RUN ?= data/outputs/quickstart/train_diffusion_unet_lowdim
+# Cell v3 (the fast cell: a 4x expert, a ~5 s cycle): 400 demos for 100 epochs (~10 400 steps);
+# 50 demos at that speed teach a grasp too coarse for the faster transfer (docs/results/
+# fast_preset_5s_v2_amd_epyc_zen1_avx2). Cell v2's settings and job: QS_DEMOS=50 QS_EPOCHS=300
+# QS_DEMO_ARGS="--preset v2" with other QS_STORE/QS_RUN. A store holds one cell version: hence _v3.
+QS_DEMOS ?= 400
+QS_EPOCHS ?= 100
+QS_STORE ?= data/demos/quickstart_lowdim_v3.zarr
+QS_RUN ?= data/outputs/quickstart/train_diffusion_unet_lowdim_v3
 QS_EVAL_N ?= 50
-QS_TRAIN_ARGS ?= training.num_epochs=300 dataloader.batch_size=64 'policy.down_dims=[32,64,128]' \
-	optimizer.lr=1e-3 training.lr_warmup_steps=200 training.val_every=50 training.checkpoint_every=50 \
+QS_DEMO_ARGS ?=
+QS_TRAIN_ARGS ?= training.num_epochs=$(QS_EPOCHS) dataloader.batch_size=64 'policy.down_dims=[32,64,128]' \
+	optimizer.lr=1e-3 training.lr_warmup_steps=200 training.val_every=25 training.checkpoint_every=25 \
 	training.rollout_every=0 dataloader.num_workers=0 val_dataloader.num_workers=0
 
 .PHONY: quickstart
@@ -68,7 +74,7 @@ quickstart: install
 	@n=$$($(BIN)/python -c "import sys; from diffusion_policy.common.replay_buffer import ReplayBuffer as R; \
 	p='$(QS_STORE)'; import os; print(max(0, $(QS_DEMOS) - (R.create_from_path(p, mode='r').n_episodes if os.path.exists(p) else 0)))"); \
 	if [ $$n -gt 0 ]; then $(BIN)/python -m diffusion_policy.scripts.generate_sim_demos --n $$n \
-	--cameras none -o $(QS_STORE); else echo "$(QS_STORE) already holds $(QS_DEMOS) demos"; fi
+	--cameras none $(QS_DEMO_ARGS) -o $(QS_STORE); else echo "$(QS_STORE) already holds $(QS_DEMOS) demos"; fi
 	$(BIN)/python train.py --config-name=train_diffusion_unet_lowdim task.dataset_path=$(QS_STORE) \
 	hydra.run.dir=$(QS_RUN) training.resume=true $(QS_TRAIN_ARGS)
 	$(BIN)/python eval_sim.py --checkpoint $(QS_RUN)/checkpoints/latest.ckpt --n $(QS_EVAL_N) \

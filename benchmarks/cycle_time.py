@@ -42,7 +42,8 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import numpy as np
 
-from diffusion_policy.control.scripted_expert import add_expert_args, expert_kwargs  # noqa: E402
+from diffusion_policy.control.scripted_expert import (add_expert_args, expert_kwargs,  # noqa: E402
+                                                     expert_settings)
 from diffusion_policy.env.sim.presets import add_preset_arg, apply_preset  # noqa: E402
 
 PICK_PHASES = ("approach", "descent", "close")
@@ -487,14 +488,16 @@ def main(argv=None) -> int:
                   f"{c['max_realtime_slip_s']:.2f} s in an episode (a busy machine): those "
                   "cycles are longer by up to that much")
     plot(results, out / "cycle_time.png")
+    expert = expert_settings(args)
     atomic_write_json(out / "cycle_time.json", {
         "command": "python benchmarks/cycle_time.py " + " ".join(sys.argv[1:] if argv is None else argv),
         "commit": source_commit(), "machine": cpu_summary(), "cell_version": CELL_VERSION,
         "seed_set": args.seeds, "n_per_exemplar": args.n, "max_pick_time_s": args.max_pick_time,
         "preset": args.preset, "cell_overrides": args.cell_cfg,
-        "expert_speed_scale": 1.0 if args.expert_speed is None else args.expert_speed,
-        "expert_pace": args.expert_pace, "expert_grasp_height": args.expert_grasp_height,
-        "expert_touchdown_speed_mps": args.expert_touchdown_speed,
+        "expert_speed_scale": expert["speed_scale"], "expert_pace": expert["pace"],
+        "expert_grasp_height": expert["grasp_height"],
+        "expert_touchdown_speed_mps": expert["touchdown_speed_mps"],
+        "expert_pad_clearance_m": expert["pad_clearance_m"],  # the settings it ran with
         "expert_kwargs": expert_kwargs(args),  # everything the scripted expert was given
         "real_cell_overrides": args.real_set, "policy_overrides": args.policy_overrides,
         "targets": {"expert": TARGETS, "learned": LEARNED_TARGETS},

@@ -104,9 +104,7 @@ def main(argv=None) -> int:
             sys.argv[1:] if argv is None else argv),
         commit=source_commit(), machine=cpu_summary(), cell_version=CELL_VERSION,
         seed_set=args.seeds, n_per_exemplar=args.n, preset=args.preset,
-        expert_speed_scale=1.0 if args.expert_speed is None else args.expert_speed,
-        expert_pace=args.expert_pace, expert_grasp_height=args.expert_grasp_height,
-        expert_touchdown_speed_mps=args.expert_touchdown_speed,
+        **{f"expert_{k}": v for k, v in ct.expert_settings(args).items()},  # what it ran with
         expert_kwargs=ct.expert_kwargs(args), points=rows,
         fastest_at_95=None if best is None else best["label"]))
     _plot(rows, out / "sweep.png")

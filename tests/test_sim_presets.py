@@ -50,9 +50,62 @@ def test_the_fast_preset_expands_to_its_cell_and_expert_and_flags_win():
     assert cell["supply_pressure_mpa"] == 0.4 and cell["osc_kp"] == 1000.0
     kw = expert_kwargs(args)
     assert kw["speed_scale"] == 2.0 and kw["grasp_height"] == "higher_hock" and kw["pace"] == "brisk"
-    # without --preset nothing changes: v2's expert and cell
+    # without --preset nothing changes: the defaults, cell v3's expert and cell
     args = _parse([])
     assert args.cell == [] and expert_kwargs(args) == {}
+
+
+def _cell_and_expert(preset: dict):
+    """The cell config and the expert's settings a preset gives on top of the defaults."""
+    import dataclasses
+
+    from diffusion_policy.control.scripted_expert import DEFAULTS
+
+    args = _parse(["--preset", preset["path"]])
+    cell = SimCellConfig.from_dict(dotlist_overrides(args.cell))
+    return (cell.to_dict(), dataclasses.asdict(cell.rehang_config()),
+            {**DEFAULTS, **expert_kwargs(args)})
+
+
+def test_cell_v3s_defaults_are_the_fast_preset_and_the_v2_preset_restores_v2():
+    import dataclasses
+
+    from diffusion_policy.action import RehangConfig
+    from diffusion_policy.control.scripted_expert import DEFAULTS, ScriptedExpert
+    from diffusion_policy.env.sim_protocol import CELL_VERSION
+
+    assert CELL_VERSION == 3
+    default = SimCellConfig()
+    fast_cell, fast_rehang, fast_expert = _cell_and_expert(load_preset("fast"))
+    # the fast preset writes the defaults out: the same cell, rehang and expert, key for key
+    assert fast_rehang == dataclasses.asdict(default.rehang_config())
+    assert {k: v for k, v in fast_cell.items() if k != "rehang"} == {
+        k: v for k, v in SimCellConfig.from_dict({}).to_dict().items() if k != "rehang"}
+    assert fast_expert == DEFAULTS
+    agent = ScriptedExpert(seed=3)
+    assert (agent.speed_scale, agent.pace, agent.grasp_height, agent.touchdown_speed_mps,
+            agent.pad_clearance_m) == (4.0, "brisk", "lower_hock", 0.1, 0.002)
+    # the v2 preset: cell v2's values, every one cell v3 changed
+    v2_cell, v2_rehang, v2_expert = _cell_and_expert(load_preset("v2"))
+    assert (v2_cell["osc_kp"], v2_cell["max_step_m"], v2_cell["target_interpolation"],
+            v2_cell["supply_pressure_mpa"], tuple(v2_cell["workspace_low_m"])) == (
+        300.0, 0.05, "step", 0.4, (0.3, -0.6, 0.005))
+    # v2's rehang: the cell's shackle geometry and speeds over RehangConfig's own defaults
+    geometry = {k: fast_rehang[k] for k in ("shackle_pos_m", "transfer_z_m", "entry", "approach_offset_m",
+                                            "hook_clearance_m", "lift_m", "withdraw_up_m",
+                                            "max_speed_mps", "max_accel_mps2", "release_dwell_s")}
+    assert v2_rehang == dataclasses.asdict(RehangConfig(**geometry))
+    assert v2_expert == dict(speed_scale=1.0, pace="operator", grasp_height="higher_hock",
+                             touchdown_speed_mps=None, pad_clearance_m=None)
+
+
+def test_none_turns_the_touchdown_cap_and_pad_floor_off_and_bad_numbers_are_refused():
+    kw = expert_kwargs(_parse(["--expert-touchdown-speed", "none", "--expert-pad-clearance", "0.004"]))
+    assert kw == {"touchdown_speed_mps": None, "pad_clearance_m": 0.004}
+    with pytest.raises(SystemExit, match="--expert-touchdown-speed must be positive"):
+        expert_kwargs(_parse(["--expert-touchdown-speed", "0"]))
+    with pytest.raises(SystemExit):  # argparse: not a number
+        _parse(["--expert-pad-clearance", "low"])
 
 
 def test_a_bad_preset_is_one_line_naming_the_file(tmp_path):

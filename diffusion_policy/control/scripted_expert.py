@@ -18,6 +18,7 @@ presses on the bird). Usage::
 """
 from __future__ import annotations
 
+import argparse
 from dataclasses import dataclass
 
 import numpy as np
@@ -97,6 +98,13 @@ PACES["brisk"] = dict(PACES["flowing"], descend_while_settling=True)
 # the TCP's grasp height from the two hocks' heights (before ExpertParams.grasp_dz_m)
 GRASP_HEIGHTS = {"higher_hock": max, "lower_hock": min}
 
+# Cell v3's expert, matched to its stiff servo and timed rehang (env/sim/cell.py): 4x the drawn
+# operators' speeds, phases joined without waits, the pads centred on the lower hock, set down
+# at 0.1 m/s over the descent's last 15 mm and kept 2 mm off the table. Cell v2's demos: 1x,
+# "operator", "higher_hock", no touchdown cap, no floor (config/sim_preset/v2.yaml).
+DEFAULTS = dict(speed_scale=4.0, pace="brisk", grasp_height="lower_hock",
+                touchdown_speed_mps=0.1, pad_clearance_m=0.002)
+
 
 # the operator's draw per episode: (low, high) of uniform draws, integers for reaction_steps
 OPERATOR_RANGES = dict(speed_mps=(0.10, 0.18), descend_speed_mps=(0.05, 0.09),
@@ -105,10 +113,10 @@ OPERATOR_RANGES = dict(speed_mps=(0.10, 0.18), descend_speed_mps=(0.05, 0.09),
                        jitter_m=(0.0, 0.0015), grasp_dz_m=(0.0015, 0.004))
 
 
-def draw_operator(rng: np.random.Generator, speed_scale: float = 1.0,
-                  pace: str = "operator", grasp_height: str = "higher_hock",
-                  touchdown_speed_mps: float | None = None,
-                  pad_clearance_m: float | None = None) -> ExpertParams:
+def draw_operator(rng: np.random.Generator, speed_scale: float = DEFAULTS["speed_scale"],
+                  pace: str = DEFAULTS["pace"], grasp_height: str = DEFAULTS["grasp_height"],
+                  touchdown_speed_mps: float | None = DEFAULTS["touchdown_speed_mps"],
+                  pad_clearance_m: float | None = DEFAULTS["pad_clearance_m"]) -> ExpertParams:
     """One operator from ``OPERATOR_RANGES`` (the draw order is the dataset's: do not reorder);
     ``speed_scale`` scales both speeds after the draw, ``pace`` sets how the phases join
     (``PACES``), ``grasp_height`` where the jaws close (``GRASP_HEIGHTS``) and
@@ -124,55 +132,79 @@ def draw_operator(rng: np.random.Generator, speed_scale: float = 1.0,
                         touchdown_speed_mps=touchdown_speed_mps, pad_clearance_m=pad_clearance_m)
 
 
+def _float_or_none(text: str):
+    """A flag's number, or ``none`` (the setting off: no cap, no floor)."""
+    if str(text).lower() in ("none", "null"):
+        return "none"
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number or 'none', got {text!r}") from None
+
+
 def add_expert_args(parser) -> None:
     """The command-line flags that choose the expert's speed, pace, grasp height, touchdown speed
     and pad clearance (``--expert-speed``, ``--expert-pace``, ``--expert-grasp-height``,
     ``--expert-touchdown-speed``, ``--expert-pad-clearance``), as the demo generator and the
-    cycle-time benchmarks take them (``--preset`` may fill them: ``env/sim/presets.py``)."""
+    cycle-time benchmarks take them (``--preset`` may fill them: ``env/sim/presets.py``). Each
+    defaults to cell v3's expert (``DEFAULTS``); ``--preset v2`` gives cell v2's."""
+    d = DEFAULTS
     parser.add_argument("--expert-speed", type=float, default=None,
                         help="the scripted expert's speed_scale (its operators' speeds times this; "
-                             "default 1)")
+                             f"default {d['speed_scale']:g}; cell v2's demos: 1)")
     parser.add_argument("--expert-pace", choices=sorted(PACES), default=None,
-                        help="how the scripted expert joins its phases (default: its own, "
-                             "operator, as in cell v2's demos; flowing: it reacts while the arm "
-                             "settles and fires the two valves without waits between them; "
-                             "brisk: flowing, and it descends while the arm is still arriving "
-                             "above the legs)")
+                        help=f"how the scripted expert joins its phases (default {d['pace']}: it "
+                             "reacts while the arm settles, fires the two valves without waits "
+                             "between them and descends while the arm is still arriving above the "
+                             "legs; flowing: the same but it waits above the legs; operator: "
+                             "cell v2's demos, with an operator's waits)")
     parser.add_argument("--expert-grasp-height", choices=sorted(GRASP_HEIGHTS), default=None,
-                        help="where the expert's jaws close (default: its own, higher_hock, as "
-                             "in cell v2's demos; lower_hock: at the lower hock, so neither hock "
-                             "is clamped above its centre)")
-    parser.add_argument("--expert-touchdown-speed", type=float, default=None, metavar="M_S",
-                        help="cap the expert's descent to this speed over its last 15 mm (default: "
-                             "no cap, as in cell v2's demos; e.g. 0.1 with a fast --expert-speed, "
-                             "so the pads do not strike the table)")
-    parser.add_argument("--expert-pad-clearance", type=float, default=None, metavar="M",
+                        help=f"where the expert's jaws close (default {d['grasp_height']}: at the "
+                             "lower hock, so neither hock is clamped above its centre; "
+                             "higher_hock: cell v2's demos)")
+    parser.add_argument("--expert-touchdown-speed", type=_float_or_none, default=None, metavar="M_S",
+                        help="cap the expert's descent to this speed over its last 15 mm (default "
+                             f"{d['touchdown_speed_mps']:g}, so the fast descent does not strike the "
+                             "table; none: no cap, as in cell v2's demos)")
+    parser.add_argument("--expert-pad-clearance", type=_float_or_none, default=None, metavar="M",
                         help="never aim the TCP so low that the pads' lower edges come within M of "
-                             "the table (default: no floor, as in cell v2's demos; e.g. 0.002 with "
-                             "a stiff servo, osc_kp=1000)")
+                             f"the table (default {d['pad_clearance_m']:g}, as the stiff servo "
+                             "needs; none: no floor, as in cell v2's demos)")
 
 
 def expert_kwargs(args) -> dict:
-    """``ScriptedExpert`` keywords from those flags (empty: the expert's defaults)."""
-    speed = 1.0 if args.expert_speed is None else args.expert_speed
-    if not speed > 0:
-        raise SystemExit(f"error: --expert-speed must be positive, got {speed}")
-    out = {"speed_scale": float(speed)} if speed != 1.0 else {}
+    """``ScriptedExpert`` keywords from those flags: only the ones given (empty: the expert's
+    defaults, cell v3's); ``none`` turns the touchdown cap or the pad floor off."""
+    out = {}
+    if args.expert_speed is not None:
+        if not args.expert_speed > 0:
+            raise SystemExit(f"error: --expert-speed must be positive, got {args.expert_speed}")
+        out["speed_scale"] = float(args.expert_speed)
     if args.expert_pace:
         out["pace"] = args.expert_pace
     if args.expert_grasp_height:
         out["grasp_height"] = args.expert_grasp_height
-    touchdown = getattr(args, "expert_touchdown_speed", None)
-    if touchdown is not None:
-        if not touchdown > 0:
-            raise SystemExit(f"error: --expert-touchdown-speed must be positive, got {touchdown}")
-        out["touchdown_speed_mps"] = float(touchdown)
-    clearance = getattr(args, "expert_pad_clearance", None)
-    if clearance is not None:
-        if not clearance >= 0:
-            raise SystemExit(f"error: --expert-pad-clearance must be >= 0, got {clearance}")
-        out["pad_clearance_m"] = float(clearance)
+    for attr, key, flag, ok, rule in (
+            ("expert_touchdown_speed", "touchdown_speed_mps", "--expert-touchdown-speed",
+             lambda v: v > 0, "positive"),
+            ("expert_pad_clearance", "pad_clearance_m", "--expert-pad-clearance",
+             lambda v: v >= 0, ">= 0")):
+        value = getattr(args, attr, None)
+        if value is None:
+            continue
+        if value == "none":
+            out[key] = None
+            continue
+        if not ok(value):
+            raise SystemExit(f"error: {flag} must be {rule} (or none), got {value}")
+        out[key] = float(value)
     return out
+
+
+def expert_settings(args) -> dict:
+    """Every setting the expert runs with under those flags (``DEFAULTS`` under the given ones),
+    as results files record them."""
+    return {**DEFAULTS, **expert_kwargs(args)}
 
 
 @dataclass
@@ -191,9 +223,10 @@ class ScriptedExpert:
     def __init__(self, style: str = "expert", seed: int | None = None, control_dt_s: float = 0.1,
                  jaw_half_spacing_m: float = JAW_HALF_SPACING_M, too_low_m: float = 0.035,
                  naive_height_m: float = 0.03, grasp_offset_m=(0.0, 0.0, 0.0),
-                 speed_scale: float = 1.0, pace: str = "operator",
-                 grasp_height: str = "higher_hock", touchdown_speed_mps: float | None = None,
-                 pad_clearance_m: float | None = None):
+                 speed_scale: float = DEFAULTS["speed_scale"], pace: str = DEFAULTS["pace"],
+                 grasp_height: str = DEFAULTS["grasp_height"],
+                 touchdown_speed_mps: float | None = DEFAULTS["touchdown_speed_mps"],
+                 pad_clearance_m: float | None = DEFAULTS["pad_clearance_m"]):
         if style not in STYLES:
             raise ValueError(f"unknown scripted expert style {style!r}; use one of {', '.join(STYLES)}")
         if not speed_scale > 0:

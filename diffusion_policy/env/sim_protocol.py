@@ -20,7 +20,10 @@ from typing import Iterable
 
 # 1: the cell up to the judge refactor (evaluated on seeds 100000+, which it was also tuned on).
 # 2: one judge (ScoreConfig), collisions, randomization presets, calibrated grip, seed sets.
-CELL_VERSION = 2
+# 3: v2's physics, judge and seeds with the fast cell's settings as the defaults (a stiff servo
+#    ramped at 250 Hz, plant-air jaws, the timed swing-shaped rehang, the 4x brisk expert; the
+#    settings of config/sim_preset/fast.yaml); config/sim_preset/v2.yaml gives v2's settings.
+CELL_VERSION = 3
 
 SEED_SETS: dict[str, tuple[int, int]] = {
     "demo": (0, 100_000),  # demonstrations (exemplar e: seed + e * 10_000, attempts continue upwards)

@@ -1,9 +1,10 @@
 description: >-
-  The fast cell (opt-in, on cell v2's physics and seeds): the arm's servo stiffened, the jaws'
-  regulator at plant air, the timed full-speed rehang rising diagonally once the bird is off the
-  table with a quicker slide into the shackle, and a 4x brisk expert that centres its pads on the
-  lower hock, keeps them off the table and sets them down gently.
-  Measured in docs/results/fast_preset_v2_amd_epyc_zen1_avx2/.
+  Cell v3's defaults, written out (the fast cell, measured on cell v2's physics and seeds as an
+  opt-in preset before it became the default): the arm's servo stiffened, the jaws' regulator at
+  plant air, the timed full-speed rehang rising diagonally once the bird is off the table with a
+  quicker slide into the shackle, and a 4x brisk expert that centres its pads on the lower hock,
+  keeps them off the table and sets them down gently; plus the real stack's envelope that expert
+  needs (real_cell:, opt-in on a robot). Measured in docs/results/fast_preset_5s_v2_amd_epyc_zen1_avx2/.
 cell:
   osc_kp: 1000.0              # the OSC's stiffest (robosuite's kp limit): settles on a target in ~0.1 s, not ~0.3 s
   max_step_m: 0.12            # the timed rehang moves up to 0.1 m per 10 Hz step

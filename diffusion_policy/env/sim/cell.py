@@ -54,6 +54,24 @@ ORACLE_KEYS = ("oracle_left_leg_pos", "oracle_right_leg_pos", "oracle_left_leg_f
                "oracle_right_leg_from_tcp", "oracle_carcass_pos", "oracle_carcass_quat")
 
 
+# Cell v3's rehang (cell v2: rest-to-rest segments, profile "segments", and RehangConfig's
+# defaults for the rest; config/sim_preset/v2.yaml): one blended, time-optimal move under the
+# UR10e's limits, measured in docs/results/fast_preset_5s_v2_amd_epyc_zen1_avx2/.
+SIM_REHANG = dict(
+    profile="timed",
+    speed_scale=1.0,  # the limits themselves: 1 m/s TCP, 2 m/s^2 per axis
+    swing_period_s=0.9,  # zero-vibration shaping against the hanging bird's swing ...
+    swing_axes="xy",  # ... of its horizontal motion only: the rise keeps its own timing
+    clear_z_m=0.6,  # straight up to here (the largest bird, 0.47 m long, 13 cm off the table), then one diagonal
+    blend_m=0.3,  # the corner there
+    entry_speed_mps=0.5,  # the slide into the slots (cell v2: 0.25 m/s, 0.3 m/s^2)
+    entry_accel_mps2=0.8,  # its braking: 1.0 grazed the shackle bar in 2 of 90 dev birds
+    entry_start_accel_mps2=1.6,  # its start, from rest in front of the slots
+    hook_dwell_s=0.0,  # none measured as needed (dev screens): the release follows the set-down
+    plan_margin=0.95,  # planned at 95 % of the limits (cell v2: 90 %), then checked at 100 %
+)
+
+
 @dataclass
 class SimCellConfig:
     """Everything a simulated cell is built from (plain values: Hydra/YAML friendly)."""
@@ -69,16 +87,18 @@ class SimCellConfig:
     # per finger, valve open: from the jaw's cylinder and regulator (docs/grip_physics.md) unless set
     clamp_force_n: float | None = None
     cylinder_bore_mm: float = 20.0  # Airtac HFZ20
-    supply_pressure_mpa: float = 0.4  # regulator, gauge: 40.8 N per finger
+    supply_pressure_mpa: float = 0.6  # regulator at plant air, gauge: 61 N per finger (cell v2: 0.4, 41 N)
     jaw_spacing_m: float = 0.14
-    osc_kp: float = 300.0
+    osc_kp: float = 1000.0  # the OSC's stiffest: settles on a target in ~0.1 s (cell v2: 300, ~0.3 s)
     controller_decimation: int = 2  # OSC torques recomputed every k physics steps (2 ms each)
-    # step: each control step's target is the OSC's goal at once (cell v2); linear: the goal ramps
-    # from the previous target over the step, as the real cell's 250 Hz servo interpolator does
-    target_interpolation: str = "step"
-    workspace_low_m: Sequence[float] = (0.3, -0.6, 0.005)
+    # linear: the goal ramps from the previous target over the step, as the real cell's 250 Hz
+    # servo interpolator does; step: each control step's target is the OSC's goal at once (cell v2)
+    target_interpolation: str = "linear"
+    # the floor keeps the pads' lower edges (16 mm below the TCP) off the table, which the stiff
+    # servo would press on (cell v2: 5 mm)
+    workspace_low_m: Sequence[float] = (0.3, -0.6, 0.016)
     workspace_high_m: Sequence[float] = (1.0, 0.6, 0.9)
-    max_step_m: float = 0.05  # per control step
+    max_step_m: float = 0.12  # per control step: the timed rehang moves up to 0.1 m a 10 Hz step (cell v2: 0.05)
     shackle_pos_m: Sequence[float] = (0.35, -0.45, 0.75)  # TCP with the legs in the slots
     shackle_mouth_dir_x: float = 1.0  # slots open towards +x (the table) or -x
     carcass_nominal_xy_m: Sequence[float] = (0.85, 0.0)
@@ -157,7 +177,7 @@ class SimCellConfig:
                     approach_offset_m=(0.12 * self.shackle_mouth_dir_x, 0.0, 0.0),
                     hook_clearance_m=SHACKLE_ENTRY_CLEARANCE_M,
                     lift_m=0.12, withdraw_up_m=0.08, max_speed_mps=0.25, max_accel_mps2=0.3,
-                    release_dwell_s=1.5)
+                    release_dwell_s=1.5, **SIM_REHANG)
         unknown = sorted(set(self.rehang) - {f.name for f in dataclasses.fields(RehangConfig)})
         if unknown:
             raise ValueError(f"sim cell config key 'rehang': unknown field(s) {unknown}; valid: "

@@ -10,8 +10,11 @@ A preset file holds ``cell:`` (sim cell overrides, the keys ``--cell`` takes), `
 ``--expert-*`` flags) and optionally ``real_cell:`` (real cell config overrides, the keys
 ``cycle_time.py --real-set`` takes and ``eval_real.py`` reads under ``cell.``: what the same
 cell asks of the real stack, e.g. the controller's envelope for a faster expert). Flags
-given on the command line win over the preset's. A preset changes no default: without it every
-command runs cell v2 as it was.
+given on the command line win over the preset's. A preset changes no default: without one every
+command runs cell v3's defaults (``SimCellConfig``, ``scripted_expert.DEFAULTS``); ``--preset v2``
+runs cell v2's settings on this cell, ``--preset fast`` writes v3's defaults out and adds the real
+stack's envelope for its expert. An expert key set to null turns that setting off (no touchdown
+cap, no pad floor).
 """
 from __future__ import annotations
 
@@ -116,5 +119,6 @@ def apply_preset(args: argparse.Namespace, fold_cell: bool = True) -> dict | Non
         args.real_set = _dotlist(preset["real_cell"]) + list(args.real_set or [])
     for key, attr in EXPERT_KEYS.items():
         if key in preset["expert"] and getattr(args, attr, None) is None:
-            setattr(args, attr, preset["expert"][key])
+            value = preset["expert"][key]
+            setattr(args, attr, "none" if value is None else value)  # null: the setting off
     return preset
