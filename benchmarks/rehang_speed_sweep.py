@@ -20,7 +20,7 @@ import numpy as np  # noqa: E402
 
 import cycle_time as ct  # noqa: E402
 
-from diffusion_policy.env.sim.presets import cell_items  # noqa: E402
+from diffusion_policy.env.sim.presets import cell_items, load_preset  # noqa: E402
 
 
 def main(argv=None) -> int:
@@ -56,9 +56,10 @@ def main(argv=None) -> int:
         raise SystemExit(f"error: --scales {args.scales!r}: give numbers in (0, 1], e.g. 0.5,1.0")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    # the reference: cell v2's rest-to-rest segments with its 0.5 s hook dwell
-    points = [] if args.no_segments else [("segments", None, ["rehang.profile=segments",
-                                                              "rehang.hook_dwell_s=0.5"])]
+    # the reference: cell v2's rest-to-rest segments with its 0.5 s hook dwell (its whole rehang,
+    # config/sim_preset/v2.yaml, over the preset's cell)
+    v2_rehang = [i for i in cell_items(load_preset("v2")) if i.startswith("rehang.")]
+    points = [] if args.no_segments else [("segments", None, v2_rehang)]
     # the timed rehang moves up to 0.1 m per 10 Hz step: the cell's per-step cap must allow it
     fast = ["rehang.profile=timed", f"rehang.swing_period_s={args.swing_period or 'null'}",
             "max_step_m=0.12"]

@@ -17,6 +17,7 @@ from diffusion_policy.env.sim.carcass import SKIN_PRIORITY
 from diffusion_policy.env.sim.cell import SimCellConfig
 from diffusion_policy.env.sim.dual_jaw_gripper import PAD_CONDIM, PAD_PRIORITY
 from diffusion_policy.env.sim.pneumatics import PneumaticJaw
+from diffusion_policy.env.sim.presets import merge_cell, preset_settings
 from diffusion_policy.env.sim_protocol import first_seed
 
 DEV = first_seed("dev")
@@ -115,16 +116,18 @@ def test_a_hock_clamped_above_its_centre_leaves_the_pads_at_speed_the_lower_hock
     ~7 mm apart in height (chi_1, dev seed 100013): centred on the higher hock, the pads close
     ~9 mm above the lower hock's centre, and the hanging bird's weight pulls that hock out of
     them in the transfer; centred on the lower hock (``grasp_height="lower_hock"``), neither hock
-    is clamped more than the operator's few mm above its centre, and the bird hangs."""
-    fast = make_sim_cell({"exemplar": "chi_1", "cameras": [], "max_step_m": 0.12,
-                          "target_interpolation": "linear",
-                          "rehang": {"profile": "timed", "swing_period_s": 0.9, "speed_scale": 0.7,
-                                     "hook_dwell_s": 0.1}})
+    is clamped more than the operator's few mm above its centre, and the bird hangs. On cell v2's
+    settings (``--preset v2``: 0.4 MPa, whose weaker clamp lets such a hock walk out) under the
+    rehang above; cell v3's 0.6 MPa holds it (docs/grip_physics.md)."""
+    v2_cell, _ = preset_settings("v2")
+    fast = make_sim_cell(merge_cell(v2_cell, {
+        "exemplar": "chi_1", "cameras": [], "max_step_m": 0.12, "target_interpolation": "linear",
+        "rehang": {"profile": "timed", "swing_period_s": 0.9, "speed_scale": 0.7, "hook_dwell_s": 0.1}}))
     try:
         seed, out = DEV + 13, {}
         for rule in ("higher_hock", "lower_hock"):
             agent = ScriptedExpert("expert", seed=seed, speed_scale=3.0, pace="flowing",
-                                   grasp_height=rule)
+                                   grasp_height=rule, touchdown_speed_mps=None, pad_clearance_m=None)
             r = HybridController(fast).run_episode(agent, seed=seed)
             out[rule] = (r, fast.info()["pads_above_hock_m"])
     finally:

@@ -14,6 +14,7 @@ import pytest
 from diffusion_policy.common.shm_ring import SharedRing
 from diffusion_policy.env.real import fake_rtde
 from diffusion_policy.env.real.session import StatusLine
+from diffusion_policy.env.sim.presets import merge_cell, preset_settings
 from diffusion_policy.env.real.ur10e_controller import (
     CMD_HOLD, CMD_KEEPALIVE, CMD_RECOVER, CMD_SCHEDULE, STATE_SPECS, STATUS_PROTECTIVE_STOP,
     STATUS_WATCHDOG_HOLD, ControlLoop, RobotConfig, UR10eController, WaypointInterpolator,
@@ -266,8 +267,13 @@ def test_interpolator_blend_never_overshoots_and_limits_acceleration():
 # The real cell on simulated hardware (sim cell in real time, fake jaw board on a pty)
 # ------------------------------------------------------------------------------------------------
 
+# The sim hardware runs cell v2's settings (--preset v2): its soft servo and 1x expert are what
+# the real cell's default envelope (0.3 m/s, 0.4 s smoothing) was sized for. Cell v3's 4x expert
+# and full-speed rehang need the fast preset's real_cell envelope (cycle_time.py --real-cell
+# --preset fast, docs/results/fast_preset_5s_v2_amd_epyc_zen1_avx2/).
+V2_CELL, V2_EXPERT = preset_settings("v2")
 SIM_CELL = dict(robot="sim", cameras=[{"key": "eye_in_hand_rgb"}], obs_hw=[64, 64],
-                sim_hardware=dict(unlock_delay_s=0.3, jaw_watchdog_ms=300))
+                sim_hardware=dict(unlock_delay_s=0.3, jaw_watchdog_ms=300, cell=V2_CELL))
 
 
 @pytest.fixture(scope="module")
@@ -360,17 +366,17 @@ def test_the_scripted_expert_hangs_a_bird_through_the_real_stack_on_the_sim_cell
                                          - info.get("clock_at_sim_zero_s", 0.0))
 
     ctrl = HybridController(sim_cell, HybridConfig(max_pick_time_s=15.0, timing="timed"))
-    res = ctrl.run_episode(WithGroundTruth(ScriptedExpert(seed=seed, control_dt_s=dt),
+    res = ctrl.run_episode(WithGroundTruth(ScriptedExpert(seed=seed, control_dt_s=dt, **V2_EXPERT),
                                            sim_cell.sim), seed=seed,
                            reset_options={"exemplar": "chi_1"})
     sim_info = res.info["sim_info"]
     assert res.stable_grasp and sim_info["success"], sim_info["failure_reason"]
     # at most one period missed (2.0 periods can come out as 2.00000000004)
     assert not res.info["faults"] and res.timing["max_gap_periods"] <= 2.0 + 1e-6
-    cell = make_sim_cell({})
+    cell = make_sim_cell(V2_CELL)
     try:
         ref = HybridController(cell, HybridConfig(max_pick_time_s=15.0)).run_episode(
-            ScriptedExpert(seed=seed, control_dt_s=dt), seed=seed,
+            ScriptedExpert(seed=seed, control_dt_s=dt, **V2_EXPERT), seed=seed,
             reset_options={"exemplar": "chi_1"})
     finally:
         cell.close()
@@ -447,7 +453,8 @@ def test_a_sim_arm_trailing_its_targets_on_a_slow_host_is_late_not_blocked():
     rings = [SharedRing.create(SIM_TARGET_SPECS, 64), SharedRing.create(SIM_STATE_SPECS, 16),
              SharedRing.create(SIM_TRUTH_SPECS, 16)]
     commands = SharedCommandQueue.create(SIM_CMD_SPECS, 8)
-    cfg = SimHardwareConfig(cell={"exemplar": "chi_1", "cameras": []})
+    # cell v2's soft servo (osc_kp 300) trails a fast line by more than the stop distance
+    cfg = SimHardwareConfig(cell=merge_cell(V2_CELL, {"exemplar": "chi_1", "cameras": []}))
     server = _SimServer(cfg, rings[0], rings[1], {}, commands, queue.Queue(), rings[2])
 
     def target(pos):

@@ -12,7 +12,7 @@ from kinematic_fake_cell import KinematicFakeCell
 
 
 def test_the_operator_draw_is_the_seeds_and_speed_scale_only_scales_the_speeds():
-    a = draw_operator(np.random.default_rng([7, 0]))
+    a = draw_operator(np.random.default_rng([7, 0]), speed_scale=1.0)
     b = draw_operator(np.random.default_rng([7, 0]), speed_scale=2.0)
     assert b.speed_mps == pytest.approx(2 * a.speed_mps)
     assert b.descend_speed_mps == pytest.approx(2 * a.descend_speed_mps)
@@ -49,7 +49,7 @@ def test_the_expert_goes_through_its_phases_in_order_right_jaw_first(scale):
     assert first_closed == (0.0, 1.0)  # the right jaw first, as the paper's operators did
     assert r.stable_grasp
     if scale == 2.0:
-        slow = PhaseLog("expert", seed=3, control_dt_s=cell.control_dt_s)
+        slow = PhaseLog("expert", seed=3, control_dt_s=cell.control_dt_s, speed_scale=1.0)
         r1 = HybridController(KinematicFakeCell(cameras=()), max_pick_time_s=30.0).run_episode(
             slow, seed=3)
         assert r.pick_time_s < 0.8 * r1.pick_time_s  # twice the speed: a clearly faster pick
@@ -110,7 +110,7 @@ def test_the_grasp_height_rule_picks_which_hock_the_pads_centre_on():
            "oracle_left_leg_pos": np.array([0.70, 0.07, 0.013])}
     spots = {}
     for rule in GRASP_HEIGHTS:
-        agent = ScriptedExpert("expert", seed=2, grasp_height=rule)
+        agent = ScriptedExpert("expert", seed=2, grasp_height=rule, pad_clearance_m=None)
         agent.phase = "descend"
         for _ in range(200):  # the target reaches the first jaw's spot (the TCP stays put)
             agent.act(obs)
@@ -145,9 +145,11 @@ def test_the_touchdown_caps_only_the_last_part_of_a_fast_descent():
            "oracle_right_leg_pos": np.array([0.70, -0.14, 0.013]),
            "oracle_left_leg_pos": np.array([0.70, 0.0, 0.013])}
     dt = 0.1
-    fast = _descent_targets(ScriptedExpert("expert", seed=4, speed_scale=4.0), dict(obs))
+    # the descent alone (cell v2's pace: the phase ends where the target arrives), no floor under it
+    free = dict(speed_scale=4.0, pace="operator", grasp_height="higher_hock", pad_clearance_m=None)
+    fast = _descent_targets(ScriptedExpert("expert", seed=4, touchdown_speed_mps=None, **free), dict(obs))
     cap = 0.05  # m/s: 5 mm a 10 Hz step, against the operator's ~28 mm at 4x
-    capped_agent = ScriptedExpert("expert", seed=4, speed_scale=4.0, touchdown_speed_mps=cap)
+    capped_agent = ScriptedExpert("expert", seed=4, touchdown_speed_mps=cap, **free)
     capped = _descent_targets(capped_agent, dict(obs))
     grasp_z = capped[-1]
     band = capped_agent.p.touchdown_m
@@ -162,8 +164,10 @@ def test_the_touchdown_caps_only_the_last_part_of_a_fast_descent():
 
     assert arrival(fast) < arrival(capped) <= arrival(fast) + 3  # the cap costs a few steps
     # a cap above the operator's speed changes nothing: v2's demos (1x, <= 0.09 m/s) are the same
-    slow = _descent_targets(ScriptedExpert("expert", seed=4), dict(obs))
-    slow_capped = _descent_targets(ScriptedExpert("expert", seed=4, touchdown_speed_mps=0.1), dict(obs))
+    v2 = dict(speed_scale=1.0, pace="operator", grasp_height="higher_hock", pad_clearance_m=None)
+    slow = _descent_targets(ScriptedExpert("expert", seed=4, touchdown_speed_mps=None, **v2), dict(obs))
+    slow_capped = _descent_targets(ScriptedExpert("expert", seed=4, touchdown_speed_mps=0.1, **v2),
+                                   dict(obs))
     assert np.array_equal(slow, slow_capped)
     with pytest.raises(ValueError, match="touchdown_speed_mps"):
         ScriptedExpert(touchdown_speed_mps=0.0)

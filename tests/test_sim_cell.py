@@ -13,6 +13,7 @@ from diffusion_policy.control.hybrid import EpisodeResult, HybridController
 from diffusion_policy.control.scripted_expert import ScriptedExpert
 from diffusion_policy.env.base import FAILURE_REASONS, Cell, LOWDIM_KEYS
 from diffusion_policy.env.sim import list_exemplars, load_exemplar, make_sim_cell
+from diffusion_policy.env.sim.presets import merge_cell, preset_settings
 from diffusion_policy.env.sim.carcass import carcass_mjcf
 from diffusion_policy.env.sim.dual_jaw_gripper import DualJawPneumaticGripper, dual_jaw_gripper_mjcf
 from diffusion_policy.env.sim.ur10e import forward_kinematics, ur10e_mjcf
@@ -108,10 +109,14 @@ def test_rehang_hangs_narrow_and_wide_birds(exemplar, seed):
     slots must catch both, and the hocks are set down on the plates, not dropped. The first two
     seeds failed (not hung: the jaws opened with a shank caught on the slot mouth, and the hock fell
     off) before the arm waited at the hook, the legs were set down, the slots moved inside the jaw
-    lines and the mouth lost its lip; the third fails when the slots move too far in."""
-    cell = make_sim_cell({"exemplar": exemplar, "cameras": []})
+    lines and the mouth lost its lip; the third fails when the slots move too far in. On cell v2's
+    settings (``--preset v2``), where the seeds were found: the slow segments set each bird down
+    at rest, so what decides is the slots' geometry (cell v3's default rehang: test_cycle_time)."""
+    v2_cell, v2_expert = preset_settings("v2")
+    cell = make_sim_cell(merge_cell(v2_cell, {"exemplar": exemplar, "cameras": []}))
     try:
-        r = HybridController(cell).run_episode(ScriptedExpert("expert", seed=seed), seed=seed)
+        r = HybridController(cell).run_episode(ScriptedExpert("expert", seed=seed, **v2_expert),
+                                               seed=seed)
     finally:
         cell.close()
     assert r.success, (r.failure_reason, r.info.get("hang"))

@@ -156,11 +156,11 @@ def test_bad_rehang_profile_and_speed_scale_are_refused():
 def test_the_sim_cell_refuses_a_timed_rehang_its_step_cap_would_clip():
     from diffusion_policy.env.sim.cell import SimCellConfig
 
-    with pytest.raises(ValueError, match="raise max_step_m"):
-        SimCellConfig.from_dict(dict(rehang=dict(profile="timed")))
+    with pytest.raises(ValueError, match="raise max_step_m"):  # cell v2's 0.05 m a step
+        SimCellConfig.from_dict(dict(max_step_m=0.05, rehang=dict(profile="timed")))
     with pytest.raises(ValueError, match="unknown field"):
         SimCellConfig.from_dict(dict(rehang=dict(profil="timed")))
-    cfg = SimCellConfig.from_dict(dict(rehang=dict(profile="timed", speed_scale=0.5)))
+    cfg = SimCellConfig.from_dict(dict(max_step_m=0.05, rehang=dict(profile="timed", speed_scale=0.5)))
     assert cfg.rehang_config().profile == "timed"  # 0.05 m a step at 10 Hz: within the cap
 
 

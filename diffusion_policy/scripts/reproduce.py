@@ -55,6 +55,10 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p.add_argument("--demos", type=Path, default=None,
                    help="demonstration store (default <output>/demos.zarr; made when missing)")
     p.add_argument("--n-demos", type=int, default=50, help="demonstrations (the paper: 50)")
+    p.add_argument("--preset", default=None, metavar="NAME",
+                   help="the demos' sim preset (generate_sim_demos --preset; config/sim_preset/): "
+                        "v2 makes them on cell v2's settings, as the README's Table I figures were; "
+                        "the cell the policies are evaluated on follows from the demos")
     p.add_argument("--n-eval", type=int, default=50, help="test-seed episodes per exemplar")
     p.add_argument("--n-eval-heldout", type=int, default=25,
                    help="test-seed episodes per held-out bird (at most --n-eval)")
@@ -128,7 +132,8 @@ class Experiment:
     def demos_cmd(self, n: int) -> list[str]:
         return [sys.executable, "-m", "diffusion_policy.scripts.generate_sim_demos", "--n", str(n),
                 "--image-size", str(self.image_size), "--workers", str(self.args.workers),
-                "--cameras", "eye_in_hand_rgb,left_rgb,right_rgb", "-o", str(self.args.demos)]
+                "--cameras", "eye_in_hand_rgb,left_rgb,right_rgb", "-o", str(self.args.demos),
+                *(["--preset", self.args.preset] if self.args.preset else [])]
 
     def train_cmd(self, method: str) -> list[str]:
         a = self.args

@@ -122,3 +122,25 @@ def apply_preset(args: argparse.Namespace, fold_cell: bool = True) -> dict | Non
             value = preset["expert"][key]
             setattr(args, attr, "none" if value is None else value)  # null: the setting off
     return preset
+
+
+def preset_settings(name: str) -> tuple[dict, dict]:
+    """A preset as Python callers take it: its sim cell config (for ``make_sim_cell``) and its
+    ``ScriptedExpert`` keywords, e.g. cell v2's settings on this cell::
+
+        cell, expert = preset_settings("v2")
+        sim = make_sim_cell(merge_cell(cell, {"exemplar": "chi_3", "cameras": []}))
+        agent = ScriptedExpert(seed=4, **expert)
+    """
+    preset = load_preset(name)
+    keys = {"speed": "speed_scale"}
+    return dict(preset["cell"]), {keys.get(k, k): v for k, v in preset["expert"].items()}
+
+
+def merge_cell(base: dict, over: dict) -> dict:
+    """``over`` on top of ``base``, the nested mappings (``rehang``, ``score``, ...) merged key by
+    key, as ``--cell`` flags fold into a preset's cell."""
+    out = dict(base)
+    for k, v in over.items():
+        out[k] = merge_cell(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
