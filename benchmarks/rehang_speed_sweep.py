@@ -1,8 +1,8 @@
 """Speed against success for the timed rehang: the scripted expert picks, the rehang plays at each
 ``speed_scale`` (every speed times the scale, every acceleration times its square), and per point
 the success, the median rehang and cycle times and the largest joint speed and acceleration the
-rehangs command are printed, written to ``sweep.json`` and plotted (``sweep.png``), with today's
-rest-to-rest segments as the reference point. Tune on ``dev`` seeds; never gates CI.
+rehangs command are printed, written to ``sweep.json`` and plotted (``sweep.png``), with the
+rest-to-rest segments (cell v2's rehang) as the reference point. Tune on ``dev`` seeds; never gates CI.
 
     python benchmarks/rehang_speed_sweep.py --scales 0.4,0.55,0.7,0.85,1.0 --n 10 --out data/outputs/rehang_sweep
 """

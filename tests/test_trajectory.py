@@ -331,3 +331,29 @@ def test_the_batched_joint_path_is_the_point_by_point_one_and_refuses_what_is_ou
     assert err.max() < 1e-9 and np.abs(q - one_by_one[:5]).max() < 1e-7
     with pytest.raises(ValueError, match="out of the UR10e's reach"):
         T.joint_path(np.array([[0.6, 0.0, 0.3], [1.6, 0.0, 0.3]]), lim)
+
+
+def test_the_real_cell_plans_a_timed_rehang_within_its_path_cap_instead_of_stretching_it():
+    """Under a path cap below the rehang's 1 m/s (the real cell's default 0.3 m/s), the timed
+    rehang is planned at that speed (``speed_scale`` lowered, the swing shaping re-planned at the
+    new timing); a rehang within the cap, and the segments one, are left as they are."""
+    import dataclasses
+
+    from diffusion_policy.env.real.real_cell import rehang_within_path_cap
+    from diffusion_policy.env.sim.cell import SimCellConfig
+
+    cfg = SimCellConfig().rehang_config()  # cell v3's: timed, 1 m/s
+    assert cfg.profile == "timed"
+    same, k = rehang_within_path_cap(cfg, 1.0)
+    assert same is cfg and k == 1.0
+    seg = dataclasses.replace(cfg, profile="segments")
+    assert rehang_within_path_cap(seg, 0.3) == (seg, 1.0)
+    slow, k = rehang_within_path_cap(cfg, 0.3)
+    assert k == pytest.approx(0.3) and slow.speed_scale == pytest.approx(0.3)
+    grasp = (0.56, 0.0, 0.03)
+    fast_traj, slow_traj = RehangTrajectory(grasp, cfg), RehangTrajectory(grasp, slow)
+    t = np.arange(0.0, slow_traj.duration_s, 0.01)
+    speed = np.linalg.norm(np.diff(slow_traj.at(t)[:, :3], axis=0), axis=1) / 0.01
+    assert speed.max() <= 0.3 * 1.01, speed.max()
+    assert speed.max() > 0.2  # planned up to the cap, not far under it
+    assert slow_traj.duration_s > 1.5 * fast_traj.duration_s

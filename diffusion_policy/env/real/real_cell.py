@@ -15,6 +15,7 @@ robot fault is latched: the operator's ``home()`` and ``recover()`` clear those.
 from __future__ import annotations
 
 import collections
+import dataclasses
 import logging
 import threading
 import time
@@ -107,6 +108,22 @@ def fit_path_to_cap(timestamps, positions, cap_mps: float, now_s: float):
     v = float((np.linalg.norm(np.diff(p, axis=0), axis=1) / np.maximum(np.diff(t), 1e-9)).max())
     k = max(1.0, v / cap_mps * 1.001) if v > cap_mps else 1.0
     return (now_s + (t - now_s) * k) if k > 1.0 else t.copy(), k
+
+
+def rehang_within_path_cap(rehang: RehangConfig, cap_mps: float) -> tuple[RehangConfig, float]:
+    """A timed rehang planned within the controller's path speed cap (``ur10e.path_max_speed_mps``):
+    its ``speed_scale`` lowered so that its fastest TCP speed is the cap (every speed times the
+    factor, every acceleration times its square, the swing shaping re-planned at that timing),
+    and the slide into the slots and the set-down, which keep their own gentle limits at any
+    ``speed_scale``, capped at it too. Returns ``(config, factor)``; factor 1: unchanged (a
+    segments rehang, or one within the cap). A faster plan handed to ``exec_path`` is stretched
+    in time instead, which keeps its path but not the timing its swing shaping was made for."""
+    planned = float(rehang.tcp_speed_mps) * float(rehang.speed_scale)
+    if rehang.profile != "timed" or not np.isfinite(cap_mps) or planned <= cap_mps:
+        return rehang, 1.0
+    k = float(cap_mps) / planned
+    return dataclasses.replace(rehang, speed_scale=float(rehang.speed_scale) * k,
+                               entry_speed_mps=min(float(rehang.entry_speed_mps), float(cap_mps))), k
 
 
 class _Schedule:
@@ -216,6 +233,11 @@ class RealCell:
                     self.cameras[cam_cfg.key] = CameraProcess(cam_cfg, RealSenseSource(cam_cfg))
                 jaw_kwargs = dict(cfg.jaws)
             robot_cfg = RobotConfig.from_dict(robot_cfg)
+            self.rehang_config, k = rehang_within_path_cap(self.rehang_config, robot_cfg.path_speed_mps)
+            if k < 1.0:
+                log.warning("real cell: the timed rehang is planned at %.0f %% of its speeds to stay "
+                            "under ur10e.path_max_speed_mps (%.2f m/s; raise it as the cell's risk "
+                            "assessment allows)", 100 * k, robot_cfg.path_speed_mps)
             for cam in self.cameras.values():
                 cam.start()
             self.jaws = SerialJaws(clock=now_s, **jaw_kwargs).start()
