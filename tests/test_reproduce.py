@@ -80,3 +80,16 @@ def test_reproduce_cli_help_and_bad_input():
         proc = subprocess.run([*base, *bad, "--dry-run"], cwd=REPO, env=ENV, capture_output=True,
                               text=True, timeout=60)
         assert proc.returncode == 2 and words in proc.stderr, proc.stderr
+
+
+def test_reproduce_makes_its_demos_under_a_preset(tmp_path):
+    """``--preset v2`` reaches the demo stage (cell v2's settings for the README's Table I)."""
+    base = [sys.executable, "-m", "diffusion_policy.scripts.reproduce", "-o", str(tmp_path / "r"),
+            "--dry-run"]
+    proc = subprocess.run([*base, "--preset", "v2"], cwd=REPO, env=ENV, capture_output=True,
+                          text=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    demos = [line for line in proc.stdout.splitlines() if "generate_sim_demos" in line]
+    assert demos and all("--preset v2" in line for line in demos), proc.stdout
+    plain = subprocess.run(base, cwd=REPO, env=ENV, capture_output=True, text=True, timeout=60)
+    assert plain.returncode == 0 and "--preset" not in plain.stdout
