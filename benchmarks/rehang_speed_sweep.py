@@ -44,9 +44,9 @@ def main(argv=None) -> int:
     preset = ct.apply_preset(args, fold_cell=False)  # fills the --expert-* flags not given
     # every point: the preset's cell, then the point's own settings, then the --cell flags
     base = cell_items(preset)
-    if args.swing_period is None:
-        args.swing_period = (preset["cell"].get("rehang", {}).get("swing_period_s", 0.9)
-                             if preset else 0.9)
+    if args.swing_period is None:  # the preset's shaping; none there (v2's segments): 0.9 s
+        period = preset["cell"].get("rehang", {}).get("swing_period_s") if preset else None
+        args.swing_period = 0.9 if period is None else period
     from diffusion_policy.scripts.eval_sim import source_commit
 
     source_commit()  # the code that runs, read before it runs (kept for the results file)
