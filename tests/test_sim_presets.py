@@ -97,6 +97,14 @@ def test_cell_v3s_defaults_are_the_fast_preset_and_the_v2_preset_restores_v2():
     assert v2_rehang == dataclasses.asdict(RehangConfig(**geometry))
     assert v2_expert == dict(speed_scale=1.0, pace="operator", grasp_height="higher_hock",
                              touchdown_speed_mps=None, pad_clearance_m=None)
+    # the same for Python callers: the preset's cell and the expert's keywords
+    from diffusion_policy.env.sim.presets import merge_cell, preset_settings
+
+    cell, expert = preset_settings("v2")
+    assert cell == load_preset("v2")["cell"] and {**DEFAULTS, **expert} == v2_expert
+    merged = merge_cell(cell, {"exemplar": "chi_3", "rehang": {"hook_dwell_s": 0.2}})
+    assert merged["rehang"]["hook_dwell_s"] == 0.2 and merged["rehang"]["profile"] == "segments"
+    assert cell["rehang"]["hook_dwell_s"] == 0.5  # merged into a copy
 
 
 def test_none_turns_the_touchdown_cap_and_pad_floor_off_and_bad_numbers_are_refused():

@@ -132,9 +132,11 @@ def preset_settings(name: str) -> tuple[dict, dict]:
         sim = make_sim_cell(merge_cell(cell, {"exemplar": "chi_3", "cameras": []}))
         agent = ScriptedExpert(seed=4, **expert)
     """
-    preset = load_preset(name)
-    keys = {"speed": "speed_scale"}
-    return dict(preset["cell"]), {keys.get(k, k): v for k, v in preset["expert"].items()}
+    from diffusion_policy.control.scripted_expert import expert_kwargs
+
+    args = argparse.Namespace(preset=name, **{attr: None for attr in EXPERT_KEYS.values()})
+    preset = apply_preset(args, fold_cell=False)  # the expert flags, as a command fills them
+    return dict(preset["cell"]), expert_kwargs(args)
 
 
 def merge_cell(base: dict, over: dict) -> dict:
