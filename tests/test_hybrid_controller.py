@@ -200,3 +200,25 @@ def test_the_rehang_goes_to_a_cells_exec_path_sampled_at_its_path_period(monkeyp
     assert np.allclose(r2.grasp_pos, r.grasp_pos)
     assert np.allclose(rehang_calls[0][0],
                        RehangTrajectory(r2.grasp_pos, cfg).sample(plain.control_dt_s)[1])
+
+
+def test_the_rehang_starts_where_the_cell_sent_the_arm_not_at_a_wild_policy_target():
+    """An untrained policy may close both jaws at a target far outside the workspace: the cell
+    clips it into its box, and the rehang is planned from there (cell v3's timed planner refuses
+    a point out of the UR10e's reach, which a raw 1.7 m target is)."""
+    from diffusion_policy.env.sim import make_sim_cell
+
+    class Wild:
+        def reset(self):
+            pass
+
+        def act(self, obs):
+            return np.array([[1.7, 0.0, 0.3, 1.0, 1.0]])
+
+    cell = make_sim_cell({"exemplar": "chi_1", "cameras": []})
+    try:
+        r = HybridController(cell, max_pick_time_s=2.0).run_episode(Wild(), seed=1000000)
+        assert r.stable_grasp and r.grasp_pos is not None
+        assert cell.box.contains(r.grasp_pos) and r.grasp_pos[0] == cell.box.high[0]
+    finally:
+        cell.close()
