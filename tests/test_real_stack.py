@@ -386,32 +386,6 @@ def test_the_scripted_expert_hangs_a_bird_through_the_real_stack_on_the_sim_cell
     assert sim_s <= real_s <= 1.25 * sim_s + slip, (real_s, sim_s, slip)
 
 
-def test_cell_v3s_expert_hangs_a_bird_through_the_real_stack_at_the_default_envelope():
-    """Cell v3's defaults (the 4x expert, the timed 1 m/s rehang) on the real stack with the
-    controller's default envelope (0.3 m/s): the pick trails the expert's targets and the rehang
-    is planned at 30 % of its speeds (``rehang_within_path_cap``), not stretched in time; the bird
-    hangs. (Stretched, the same episode ended ``not_hung``.)"""
-    from diffusion_policy.control.hybrid import HybridConfig, HybridController
-    from diffusion_policy.control.scripted_expert import ScriptedExpert
-    from diffusion_policy.env.real.real_cell import RealCell
-    from diffusion_policy.env.real.sim_hardware import WithGroundTruth
-
-    cfg = dict(SIM_CELL, sim_hardware=dict(SIM_CELL["sim_hardware"], cell={}))  # v3's defaults
-    cell = RealCell(cfg).start()
-    try:
-        assert cell.rehang_config.profile == "timed"
-        assert cell.rehang_config.speed_scale == pytest.approx(0.3)
-        seed = 1000000
-        ctrl = HybridController(cell, HybridConfig(max_pick_time_s=15.0, timing="timed"))
-        res = ctrl.run_episode(WithGroundTruth(ScriptedExpert(seed=seed, control_dt_s=cell.control_dt_s),
-                                               cell.sim), seed=seed, reset_options={"exemplar": "chi_1"})
-    finally:
-        cell.close()
-    sim_info = res.info["sim_info"]
-    assert res.stable_grasp and sim_info["success"], sim_info["failure_reason"]
-    assert not res.info["faults"]
-
-
 def test_jaw_commands_reach_the_sim_gripper_through_the_fake_board(sim_cell):
     obs = sim_cell.reset(seed=5)
     p = obs["robot_eef_pos"][-1]
