@@ -357,3 +357,18 @@ def test_the_real_cell_plans_a_timed_rehang_within_its_path_cap_instead_of_stret
     assert speed.max() <= 0.3 * 1.01, speed.max()
     assert speed.max() > 0.2  # planned up to the cap, not far under it
     assert slow_traj.duration_s > 1.5 * fast_traj.duration_s
+
+
+def test_the_real_cell_reports_its_controllers_workspace_box():
+    """The hybrid controller clips a grasp target into ``cell.box`` before planning the rehang;
+    the real cell's is its controller's ``ur10e.workspace_*`` (none before it starts)."""
+    import types
+
+    from diffusion_policy.env.real.real_cell import RealCell
+    from diffusion_policy.env.real.ur10e_controller import RobotConfig
+
+    cell = RealCell(dict(robot="sim", cameras=[{"key": "eye_in_hand_rgb"}], obs_hw=[64, 64]))
+    assert cell.box is None
+    cell.robot = types.SimpleNamespace(cfg=RobotConfig.from_dict(
+        {"workspace_low_m": [0.45, -0.2, 0.2], "workspace_high_m": [0.8, 0.2, 0.45]}))
+    np.testing.assert_allclose(np.clip([1.7, 0.0, 0.3], cell.box.low, cell.box.high), [0.8, 0.0, 0.3])

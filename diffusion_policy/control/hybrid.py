@@ -178,7 +178,7 @@ class HybridController:
         grasp_pos = None
         if fired:
             grasp_pos = np.asarray(last_action[POS], dtype=np.float64)
-            box = getattr(cell, "box", None) or getattr(getattr(cell, "robot", None), "box", None)
+            box = getattr(cell, "box", None)  # the sim cell's, the real cell's controller's
             if box is not None:  # where the arm was sent: the cell clips every target into its box
                 grasp_pos = np.clip(grasp_pos, box.low, box.high)  # (an untrained policy's need not be)
             self._rehang(grasp_pos, commanded, applied, video, n_pick, ahead.take(grasp_pos))

@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from diffusion_policy.common.config import dataclass_from_dict
-from diffusion_policy.action import JAWS, POS, RehangConfig, binarize_jaws
+from diffusion_policy.action import JAWS, POS, RehangConfig, WorkspaceBox, binarize_jaws
 from diffusion_policy.env.base import RGB_KEYS
 from diffusion_policy.env.real.realsense import (CameraConfig, CameraProcess, RealSenseSource,
                                                  SimFrameSource)
@@ -368,6 +368,14 @@ class RealCell:
     def exec_actions(self, actions: np.ndarray, timestamps: np.ndarray) -> None:
         """Schedule targets at ``now()``-clock times; replaces anything scheduled from the first on."""
         self._exec(actions, timestamps, path=False)
+
+    @property
+    def box(self):
+        """The workspace box the controller clips every target into (its ``ur10e.workspace_*``;
+        None before ``start``)."""
+        if self.robot is None:
+            return None
+        return WorkspaceBox(self.robot.cfg.workspace_low_m, self.robot.cfg.workspace_high_m)
 
     @property
     def path_dt_s(self) -> float:
