@@ -603,7 +603,7 @@ def test_cpu_profile_composes_the_paper_policy_at_its_documented_size(method):
     assert cpu.policy.trunk_width == 16 and paper.policy.trunk_width == 64
     assert (cpu.horizon, cpu.n_obs_steps, cpu.n_action_steps) == (
         paper.horizon, paper.n_obs_steps, paper.n_action_steps)  # e.g. LSTM-GMM's sequence of 10
-    assert cpu.checkpoint.topk.monitor_key == "test/success_rate" and cpu.checkpoint.topk.mode == "max"
+    assert cpu.checkpoint.topk.monitor_key == "dev/success_rate" and cpu.checkpoint.topk.mode == "max"
     assert cpu.task.env_runner.seed_set == "dev"  # rollouts pick checkpoints on dev, never test
     changed = {k for k in paper.policy if k != "shape_meta" and paper.policy[k] != cpu.policy[k]}
     allowed = {"crop_shape", "trunk_width", "down_dims", "hidden_dim", "train_n_neg",

@@ -302,14 +302,22 @@ def test_runner_run_gives_training_metrics_and_a_video(tmp_path):
                           controller={"max_pick_time_s": 1.0})
     policy = TinyPolicy(n_action_steps=4, jaw_values=(0.2, 0.9))
     metrics = runner.run(policy)
-    assert metrics["test/success_rate"] == 0.0 and metrics["test/n_episodes"] == 4
-    assert metrics["test/success_rate/chi_1"] == 0.0 and metrics["test/failures/timeout"] == 4
-    assert math.isnan(metrics["test/mean_pick_time_s"])
-    video = Path(metrics["test/video"])
+    assert metrics["dev/success_rate"] == 0.0 and metrics["dev/n_episodes"] == 4
+    assert metrics["dev/success_rate/chi_1"] == 0.0 and metrics["dev/failures/timeout"] == 4
+    assert math.isnan(metrics["dev/mean_pick_time_s"])
+    video = Path(metrics["dev/video"])
     assert video.is_file() and video.stat().st_size > 1000 and "run_0000" in str(video)
     assert policy.n_resets == 4
     again = runner.run(policy)  # the in-process cell is reused; a new run directory
-    assert "run_0001" in again["test/video"]
+    assert "run_0001" in again["dev/video"]
+    # the metrics are named after the seed set the episodes ran on: a run on the test seeds
+    # logs test/..., never a dev figure under a test name or the reverse
+    assert not any(k.startswith("test/") for k in metrics)
+    on_test = _fake_runner(tmp_path / "test_seeds", n_workers=1, n_episodes_per_exemplar=1,
+                           seed_set="test", seed=None, shape_meta=runner.shape_meta,
+                           controller={"max_pick_time_s": 1.0}).run(policy)
+    assert on_test["test/n_episodes"] == 2 and on_test["test/failures/timeout"] == 2
+    assert not any(k.startswith("dev/") for k in on_test)
 
 
 @pytest.mark.timeout(180)
@@ -537,10 +545,10 @@ def test_eval_sim_checkpoint_loads_in_workers(tmp_path):
     metrics = runner.run(policy)
     # 5 pick steps of at most 6 cm cannot bring the TCP from home down to the legs (~0.5 m):
     # the untrained policy fails both episodes, and every failure is counted under its reason
-    assert metrics["test/n_episodes"] == 2 and metrics["test/success_rate"] == 0.0
-    assert sum(v for k, v in metrics.items() if k.startswith("test/failures/")) == 2
-    assert set(metrics) >= {"test/success_rate/chi_1", "test/success_rate/chi_2",
-                            "test/mean_pick_time_s"}
+    assert metrics["dev/n_episodes"] == 2 and metrics["dev/success_rate"] == 0.0
+    assert sum(v for k, v in metrics.items() if k.startswith("dev/failures/")) == 2
+    assert set(metrics) >= {"dev/success_rate/chi_1", "dev/success_rate/chi_2",
+                            "dev/mean_pick_time_s"}
     assert all(torch.equal(before[k], v) for k, v in policy.state_dict().items())
 
 

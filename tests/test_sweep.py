@@ -109,13 +109,13 @@ def test_submitit_local_sweep_then_aggregate(tmp_path):
         assert cfg["task"]["dataset"]["max_train_episodes"] == 4
         last = json.loads((run / "summary.json").read_text())["last_metrics"]
         seeds.append(cfg["training"]["seed"])
-        assert last["test/n_episodes"] == 1  # the run ended with its rollout evaluation
-        assert last["test/success_rate"] in (0.0, 1.0)  # the rate of that one episode
-        rates.append(last["test/success_rate"])
+        assert last["dev/n_episodes"] == 1  # the run ended with its rollout evaluation
+        assert last["dev/success_rate"] in (0.0, 1.0)  # the rate of that one episode
+        rates.append(last["dev/success_rate"])
         val_losses.append(last["val_loss"])
     assert sorted(seeds) == [0, 1]
 
-    for metric, values in [("test/success_rate", rates), ("val_loss", val_losses)]:
+    for metric, values in [("dev/success_rate", rates), ("val_loss", val_losses)]:
         args = [sys.executable, "-m", "diffusion_policy.scripts.aggregate_runs", str(sweep_dir)]
         if metric != aggregate_runs.DEFAULT_METRIC:
             args += ["--metric", metric]
@@ -152,15 +152,15 @@ def test_aggregate_groups_by_policy_and_demos(tmp_path, capsys):
             for seed in (2, 0, 1):
                 v = 0.1 * seed + (n_demos or 100) / 100 + (name == "train_diffusion_unet_lowdim")
                 values.setdefault((name, n_demos), []).append(v)
-                write_run(tmp_path, num, name, n_demos, seed, {"test/success_rate": v})
+                write_run(tmp_path, num, name, n_demos, seed, {"dev/success_rate": v})
                 num += 1
     write_run(tmp_path, num, "train_ibc_dfo_lowdim", 10, 0, None)  # still running
     write_run(tmp_path, num + 1, "train_ibc_dfo_lowdim", 10, 1, {"val_loss": 1.0})  # no rollout
 
     assert aggregate_runs.main([str(tmp_path)]) == 0
     out = capsys.readouterr().out
-    assert "18 of 19 finished runs aggregated; 1 without test/success_rate; 1 unfinished" in out
-    rows = list(csv.DictReader(open(tmp_path / "ablation_test_success_rate.csv")))
+    assert "18 of 19 finished runs aggregated; 1 without dev/success_rate; 1 unfinished" in out
+    rows = list(csv.DictReader(open(tmp_path / "ablation_dev_success_rate.csv")))
     assert [(r["policy"], r["n_demos"]) for r in rows] == [
         ("diffusion_unet_lowdim", "10"), ("diffusion_unet_lowdim", "25"),
         ("diffusion_unet_lowdim", "all"), ("lstm_gmm_lowdim", "10"), ("lstm_gmm_lowdim", "25"),
@@ -172,7 +172,7 @@ def test_aggregate_groups_by_policy_and_demos(tmp_path, capsys):
         assert float(r["mean"]) == pytest.approx(np.mean(v))
         assert float(r["std"]) == pytest.approx(np.std(v, ddof=1))
 
-    assert aggregate_runs.main([str(tmp_path), "--metric", "test/succes_rate"]) == 2
+    assert aggregate_runs.main([str(tmp_path), "--metric", "dev/succes_rate"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "test/succes_rate" in err[0] and "test/success_rate" in err[0]
+    assert len(err) == 1 and "dev/succes_rate" in err[0] and "dev/success_rate" in err[0]
     assert aggregate_runs.main([str(tmp_path / "nowhere")]) == 2

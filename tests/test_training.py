@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+import yaml
 
 from diffusion_policy.common.checkpoint import (CheckpointError, flatten_state, load_policy,
                                                 read_checkpoint, save_checkpoint,
@@ -180,9 +181,9 @@ def test_training_report_reads_rollouts_and_draws_the_summary(tmp_path, capsys):
         end = {"epoch": epoch, "train_loss": 0.5 / (1 + epoch), "global_step": 3 * epoch + 3,
                "epoch_end": True, "val_loss": 0.4 / (1 + epoch), "val_action_mse": 0.2 / (1 + epoch)}
         if epoch in (1, 3):
-            end.update({"test/success_rate": 0.25 * epoch, "test/success_rate/chi_1": 0.5,
-                        "test/n_episodes": 4, "test/failures/missed_leg": 4 - epoch,
-                        "test/video": str(video)})
+            end.update({"dev/success_rate": 0.25 * epoch, "dev/success_rate/chi_1": 0.5,
+                        "dev/n_episodes": 4, "dev/failures/missed_leg": 4 - epoch,
+                        "dev/video": str(video)})
         lines.append(end)
     (run / "logs.jsonl").write_text("".join(json.dumps(r) + "\n" for r in lines) + '{"torn": ')
     steps, epochs = read_training_log(run)
@@ -198,8 +199,29 @@ def test_training_report_reads_rollouts_and_draws_the_summary(tmp_path, capsys):
     page = (run / "report.html").read_text()
     assert page.count("<video") == 2 and 'src="rollouts/run_0000/videos/chi_1_ep000_seed100000.mp4"' in page
     assert "75.0 %" in page and "missed_leg 1" in page and "data:image/png;base64," in page
+    assert "Rollouts during training (dev seeds)" in page
     assert main([str(tmp_path / "nowhere")]) == 2
     assert "no training log" in capsys.readouterr().err
+
+
+def test_training_report_reads_old_logs_whose_dev_rollouts_were_named_test(tmp_path):
+    """Runs logged before the metrics were named after their seed set wrote test/... for dev-seed
+    rollouts: their reports still read, and say the seeds the run's config ran them on."""
+    from diffusion_policy.workspace.training_report import render_training_html, rollout_rows
+
+    run = tmp_path / "old_run"
+    (run / ".hydra").mkdir(parents=True)
+    (run / ".hydra" / "config.yaml").write_text(
+        yaml.safe_dump({"task": {"env_runner": {"seed_set": "dev"}}}))
+    end = {"epoch": 0, "global_step": 3, "epoch_end": True, "train_loss": 0.5,
+           "test/success_rate": 0.5, "test/success_rate/chi_2": 0.25, "test/n_episodes": 8,
+           "test/failures/one_leg_only": 4}
+    (run / "logs.jsonl").write_text(json.dumps(end) + "\n")
+    rows = rollout_rows([end], run)
+    assert rows == [dict(epoch=0, seed_set="test", success_rate=0.5, n_episodes=8,
+                         per_exemplar={"chi_2": 0.25}, failures={"one_leg_only": 4}, video=None)]
+    page = render_training_html(run)
+    assert "Rollouts during training (dev seeds)" in page and "50.0 %" in page
 
 
 def test_multirun_sweeps_seeds_into_separate_run_dirs(stores, tmp_path):
@@ -311,6 +333,33 @@ def test_num_threads_sets_the_training_process_threads_and_refuses_zero(stores, 
         assert torch.get_num_threads() == 1
     finally:
         torch.set_num_threads(threads)
+
+
+def test_a_topk_key_named_after_another_seed_set_is_refused_before_anything_is_built(stores, tmp_path):
+    """The rollouts log under their seed set (dev/...): ranking checkpoints by test/success_rate
+    would keep none, so it is one clear error naming the key and the fix, before training."""
+    from hydra import compose, initialize_config_dir
+
+    from diffusion_policy.workspace.train_workspace import TrainWorkspace
+
+    overrides = [f"task.dataset_path={stores['lowdim']}", *COMMON, *SMALL["diffusion_unet"],
+                 "training.num_epochs=1", "logging.mode=disabled", "checkpoint.topk.mode=max"]
+    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
+        old = compose(config_name="train_diffusion_unet_lowdim",
+                      overrides=[*overrides, "checkpoint.topk.monitor_key=test/success_rate"])
+        on_test = compose(config_name="train_diffusion_unet_lowdim",
+                          overrides=[*overrides, "checkpoint.topk.monitor_key=test/success_rate",
+                                     "task.env_runner.seed_set=test"])
+        dev = compose(config_name="train_diffusion_unet_lowdim",
+                      overrides=[*overrides, "checkpoint.topk.monitor_key=dev/success_rate"])
+    with pytest.raises(TrainingConfigError) as e:
+        TrainWorkspace(old, output_dir=tmp_path / "old").run()
+    assert str(e.value) == ("checkpoint.topk.monitor_key=test/success_rate: the in-training "
+                            "rollouts run on the 'dev' seeds (task.env_runner.seed_set) and log "
+                            "dev/...; set checkpoint.topk.monitor_key=dev/success_rate")
+    assert not (tmp_path / "old").exists()  # nothing was built or written
+    TrainWorkspace(on_test, output_dir=tmp_path / "t").check_monitor_key()  # the set it names
+    TrainWorkspace(dev, output_dir=tmp_path / "d").check_monitor_key()
 
 
 def test_resume_continues_step_count_and_loss_curve_exactly(stores, tmp_path):
@@ -501,8 +550,8 @@ def test_fused_adamw_makes_the_loop_update_and_resumes_exactly():
 
 
 def test_topk_keeps_the_best_k_and_reports_evictions():
-    topk = TopKCheckpoints("test/success_rate", mode="max", k=2)
-    assert topk.filename(3, 0.5) == "epoch=0003-test_success_rate=0.5000.ckpt"
+    topk = TopKCheckpoints("dev/success_rate", mode="max", k=2)
+    assert topk.filename(3, 0.5) == "epoch=0003-dev_success_rate=0.5000.ckpt"
     assert topk.add(0.2, "a") == [] and topk.add(0.5, "b") == []
     assert not topk.would_keep(0.1) and topk.would_keep(0.4)
     assert topk.add(0.4, "c") == ["a"]
@@ -520,14 +569,14 @@ def test_topk_of_a_copied_run_folder_ranks_and_evicts_only_its_own_files(tmp_pat
     finished run in a copy). It now ranks the copies in its own folder."""
     src, dst = tmp_path / "run" / "checkpoints", tmp_path / "run_more" / "checkpoints"
     src.mkdir(parents=True)
-    topk = TopKCheckpoints("test/success_rate", mode="max", k=2)
+    topk = TopKCheckpoints("dev/success_rate", mode="max", k=2)
     for epoch, value in ((149, 0.87), (199, 0.8)):
         path = src / topk.filename(epoch, value)
         path.write_bytes(b"weights")
         topk.add(value, str(path))
     state = topk.state_dict()
     shutil.copytree(src, dst)
-    resumed = TopKCheckpoints("test/success_rate", mode="max", k=2)
+    resumed = TopKCheckpoints("dev/success_rate", mode="max", k=2)
     resumed.load_state_dict(state, dst)
     assert [Path(e["path"]).parent for e in resumed.entries] == [dst, dst]
     evicted = resumed.add(0.9, str(dst / resumed.filename(249, 0.9)))
@@ -535,7 +584,7 @@ def test_topk_of_a_copied_run_folder_ranks_and_evicts_only_its_own_files(tmp_pat
     assert sorted(p.name for p in src.iterdir()) == sorted(
         [topk.filename(149, 0.87), topk.filename(199, 0.8)])  # the original run keeps its files
     (dst / topk.filename(149, 0.87)).unlink()  # a ranked file gone from the copy: dropped
-    again = TopKCheckpoints("test/success_rate", mode="max", k=2)
+    again = TopKCheckpoints("dev/success_rate", mode="max", k=2)
     again.load_state_dict(state, dst)
     assert [Path(e["path"]).name for e in again.entries] == [topk.filename(199, 0.8)]
 

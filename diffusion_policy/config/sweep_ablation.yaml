@@ -1,6 +1,6 @@
 # Ablation sweep: policy x number of training demonstrations x seed (3 x 3 x 3 = 27 runs).
 #   python train.py -m --config-name=sweep_ablation hydra/launcher=slurm
-#   python -m diffusion_policy.scripts.aggregate_runs <sweep dir> --metric test/success_rate
+#   python -m diffusion_policy.scripts.aggregate_runs <sweep dir> --metric dev/success_rate
 # `method` selects a whole train config (config/method/<policy>_<obs>.yaml includes
 # config/train_<policy>_<obs>.yaml), so each policy keeps its own horizon, observation steps,
 # batch size and EMA: Hydra cannot sweep --config-name, it can sweep a group. Every run ends

@@ -67,7 +67,7 @@ logging:
 checkpoint:
   save_last: true           # checkpoints/latest.ckpt, the resume point
   topk:
-    monitor_key: val_loss   # any logged epoch metric, e.g. test/success_rate with mode max
+    monitor_key: val_loss   # any logged epoch metric, e.g. dev/success_rate with mode max
     mode: min
     k: 3
 

@@ -314,35 +314,39 @@ class SimRunner:
                     videos=videos, wall_time_s=wall, interrupted=interrupted)
 
     def run(self, policy) -> dict:
-        """Training-log metrics: ``test/success_rate``, per-exemplar success, mean pick time,
-        failure counts, a video path (when ``n_videos`` > 0)."""
+        """Training-log metrics named after the seed set they ran on (``dev/success_rate`` for
+        the default ``dev`` set): per-exemplar success, mean pick time, failure counts, a video
+        path (when ``n_videos`` > 0)."""
         run_dir = None
         if self.output_dir is not None:
             run_dir = self.output_dir / f"run_{self._n_runs:04d}"
         self._n_runs += 1
         res = self.evaluate(policy, video_dir=(run_dir / "videos") if run_dir else None)
-        return metrics_from_rows(res["rows"], res["videos"], res["wall_time_s"])
+        return metrics_from_rows(res["rows"], res["videos"], res["wall_time_s"], self.seed_set)
 
 
 def metrics_from_rows(rows: Sequence[Mapping[str, Any]], videos: Sequence[str] = (),
-                      wall_time_s: float | None = None) -> dict:
-    """Flat scalar metrics for the training log."""
+                      wall_time_s: float | None = None, seed_set: str = DEFAULT_SEED_SET) -> dict:
+    """Flat scalar metrics for the training log, prefixed with the seed set the episodes ran on
+    (``dev/success_rate``, ``dev/failures/<reason>``, ...), so a log or a checkpoint's name never
+    passes a dev-seed figure off as a test-seed one."""
     out: dict[str, Any] = {}
+    k = f"{seed_set}/"
     n = len(rows)
-    out["test/success_rate"] = sum(r["success"] for r in rows) / n if n else float("nan")
-    out["test/n_episodes"] = n
+    out[k + "success_rate"] = sum(r["success"] for r in rows) / n if n else float("nan")
+    out[k + "n_episodes"] = n
     for ex in dict.fromkeys(r["exemplar"] for r in rows):
         ex_rows = [r for r in rows if r["exemplar"] == ex]
-        out[f"test/success_rate/{ex}"] = sum(r["success"] for r in ex_rows) / len(ex_rows)
+        out[k + f"success_rate/{ex}"] = sum(r["success"] for r in ex_rows) / len(ex_rows)
     picks = [r["pick_time_s"] for r in rows if r["success"] and math.isfinite(r["pick_time_s"])]
-    out["test/mean_pick_time_s"] = float(np.mean(picks)) if picks else float("nan")
+    out[k + "mean_pick_time_s"] = float(np.mean(picks)) if picks else float("nan")
     times = [r["time_s"] for r in rows if math.isfinite(r["time_s"])]
-    out["test/mean_episode_time_s"] = float(np.mean(times)) if times else float("nan")
+    out[k + "mean_episode_time_s"] = float(np.mean(times)) if times else float("nan")
     for reason, count in collections.Counter(r["failure_reason"] for r in rows
                                              if not r["success"]).items():
-        out[f"test/failures/{reason}"] = count
+        out[k + f"failures/{reason}"] = count
     if videos:
-        out["test/video"] = str(videos[0])
+        out[k + "video"] = str(videos[0])
     if wall_time_s is not None:
-        out["test/wall_time_s"] = float(wall_time_s)
+        out[k + "wall_time_s"] = float(wall_time_s)
     return out

@@ -29,7 +29,7 @@ import yaml
 from diffusion_policy.common.checkpoint import atomic_write_bytes
 from diffusion_policy.common.eval_report import atomic_write_csv
 
-DEFAULT_METRIC = "test/success_rate"
+DEFAULT_METRIC = "dev/success_rate"  # the in-training rollouts (dev seeds); older runs: test/...
 
 
 class AggregateError(ValueError):

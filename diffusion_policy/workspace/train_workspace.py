@@ -602,10 +602,31 @@ class TrainWorkspace:
         torch.set_num_threads(n)
         self.print(f"torch CPU threads: {n} (training.num_threads)")
 
+    def check_monitor_key(self) -> None:
+        """A top-k key named after a seed set (``dev/success_rate``) must name the set the
+        in-training rollouts run on: they log their metrics under it, and a run ranked by a key
+        it never logs would keep no top-k checkpoint. Checked before anything is built."""
+        from diffusion_policy.env.sim_protocol import SEED_SETS
+
+        key = str(self.cfg.checkpoint.topk.monitor_key)
+        prefix, _, rest = key.partition("/")
+        node = self.cfg.task.get("env_runner")
+        if not rest or prefix not in SEED_SETS or node is None:
+            return
+        from diffusion_policy.env_runner.sim_runner import DEFAULT_SEED_SET
+
+        seed_set = str(node.get("seed_set") or DEFAULT_SEED_SET)
+        if prefix != seed_set:
+            raise TrainingConfigError(
+                f"checkpoint.topk.monitor_key={key}: the in-training rollouts run on the "
+                f"{seed_set!r} seeds (task.env_runner.seed_set) and log {seed_set}/...; set "
+                f"checkpoint.topk.monitor_key={seed_set}/{rest}")
+
     def run(self) -> dict:
         cfg, t = self.cfg, self.cfg.training
         started = time.monotonic()
         self.set_num_threads(t.get("num_threads"))
+        self.check_monitor_key()
         seed_everything(int(t.seed))
         self.dataloader_generator.manual_seed(int(t.seed))
 

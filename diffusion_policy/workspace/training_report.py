@@ -13,11 +13,39 @@ from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 import numpy as np
+import yaml
 
 from diffusion_policy.common.eval_report import (_HTML_CSS, _atomic_savefig, _esc, _img, _pyplot,
                                                  atomic_write_text, read_jsonl)
 
-SUCCESS_KEY = "test/success_rate"
+# In-training rollouts log their metrics under the seed set they ran on (``dev/success_rate``);
+# logs written before that named them ``test/...`` although they ran on the dev seeds.
+ROLLOUT_SEED_SETS = ("dev", "test")
+
+
+def rollout_seed_set(record: Mapping) -> str | None:
+    """The seed set an epoch record's rollout metrics are named after, or None (no rollout)."""
+    for s in ROLLOUT_SEED_SETS:
+        if isinstance(record.get(f"{s}/success_rate"), (int, float)):
+            return s
+    return None
+
+
+def rollout_seeds(run_dir: str | Path, rows: Sequence[Mapping]) -> str:
+    """The seed set a run's rollouts ran on: its Hydra config's ``task.env_runner.seed_set`` when
+    the run folder holds one (right for old logs too, whose keys said ``test/`` whatever the set),
+    else the seed set its metrics are named after."""
+    cfg = Path(run_dir) / ".hydra" / "config.yaml"
+    if cfg.is_file():
+        try:
+            seed_set = ((yaml.safe_load(cfg.read_text()) or {}).get("task") or {}) \
+                .get("env_runner", {}).get("seed_set")
+        except (yaml.YAMLError, AttributeError):
+            seed_set = None
+        if seed_set:
+            return str(seed_set)
+    sets = sorted({r["seed_set"] for r in rows})
+    return ", ".join(sets) if sets else "dev"
 
 
 def read_training_log(run_dir: str | Path) -> tuple[list[dict], list[dict]]:
@@ -39,24 +67,26 @@ def _series(records: Sequence[Mapping], key: str) -> tuple[np.ndarray, np.ndarra
 
 
 def rollout_rows(epochs: Sequence[Mapping], run_dir: str | Path | None = None) -> list[dict]:
-    """One row per epoch that ran rollouts: epoch, success (overall and per exemplar), the
-    failure mix and the video (relative to ``run_dir`` when it lies inside it)."""
+    """One row per epoch that ran rollouts: epoch, the seed set, success (overall and per
+    exemplar), the failure mix and the video (relative to ``run_dir`` when it lies inside it)."""
     out = []
     for r in epochs:
-        if not isinstance(r.get(SUCCESS_KEY), (int, float)):
+        seed_set = rollout_seed_set(r)
+        if seed_set is None:
             continue
+        key = f"{seed_set}/success_rate"
         per_ex = {k.rsplit("/", 1)[1]: v for k, v in r.items()
-                  if k.startswith(SUCCESS_KEY + "/") and isinstance(v, (int, float))}
+                  if k.startswith(key + "/") and isinstance(v, (int, float))}
         fails = {k.rsplit("/", 1)[1]: int(v) for k, v in r.items()
-                 if k.startswith("test/failures/") and isinstance(v, (int, float))}
-        video = r.get("test/video")
+                 if k.startswith(f"{seed_set}/failures/") and isinstance(v, (int, float))}
+        video = r.get(f"{seed_set}/video")
         if video and run_dir is not None:
             try:
                 video = str(Path(video).resolve().relative_to(Path(run_dir).resolve()))
             except ValueError:
                 pass
-        out.append(dict(epoch=int(r["epoch"]), success_rate=float(r[SUCCESS_KEY]),
-                        n_episodes=r.get("test/n_episodes"), per_exemplar=per_ex,
+        out.append(dict(epoch=int(r["epoch"]), seed_set=seed_set, success_rate=float(r[key]),
+                        n_episodes=r.get(f"{seed_set}/n_episodes"), per_exemplar=per_ex,
                         failures=fails, video=video))
     return out
 
@@ -108,7 +138,7 @@ def plot_training_summary(run_dir: str | Path, out: str | Path | None = None,
         ax.legend(loc="lower right", fontsize=8)
     else:
         ax.text(0.5, 0.5, "no rollouts in this run", ha="center", va="center", transform=ax.transAxes)
-    ax.set_title("rollout success (dev seeds), %")
+    ax.set_title(f"rollout success ({rollout_seeds(run_dir, rows)} seeds), %")
     for a in axes.flat:
         a.set_xlabel("epoch")
         a.grid(alpha=0.3)
@@ -144,7 +174,7 @@ def render_training_html(run_dir: str | Path, png: bytes | None = None) -> str:
     h.append("</table>\n")
     if png:
         h.append(f"<h2>Curves</h2>\n<figure>{_img(png, 'training curves')}</figure>\n")
-    h.append("<h2>Rollouts during training (dev seeds)</h2>\n")
+    h.append(f"<h2>Rollouts during training ({_esc(rollout_seeds(run_dir, rows))} seeds)</h2>\n")
     if not rows:
         h.append("<p class=\"sub\">This run made no rollouts (training.rollout_every=0, or a "
                  "low-dim task without a simulated cell).</p>\n")

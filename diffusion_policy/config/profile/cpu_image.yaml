@@ -27,6 +27,6 @@ training:
   rollout_every: 50
 checkpoint:
   topk:                        # keep the checkpoints that picked best on the dev seeds
-    monitor_key: test/success_rate
+    monitor_key: dev/success_rate   # the in-training rollouts' seed set (task.env_runner.seed_set)
     mode: max
     k: 2
