@@ -17,10 +17,12 @@ import yaml
 
 from diffusion_policy.common.eval_report import (_HTML_CSS, _atomic_savefig, _esc, _img, _pyplot,
                                                  atomic_write_text, read_jsonl)
+from diffusion_policy.env.sim_protocol import SEED_SETS
 
-# In-training rollouts log their metrics under the seed set they ran on (``dev/success_rate``);
-# logs written before that named them ``test/...`` although they ran on the dev seeds.
-ROLLOUT_SEED_SETS = ("dev", "test")
+# In-training rollouts log their metrics under the seed set they ran on (``dev/success_rate``;
+# never ``demo``, which SimRunner refuses); logs written before that named them ``test/...``
+# although they ran on the dev seeds.
+ROLLOUT_SEED_SETS = tuple(s for s in SEED_SETS if s != "demo")
 
 
 def rollout_seed_set(record: Mapping) -> str | None:
