@@ -178,9 +178,13 @@ class HybridController:
         grasp_pos = None
         if fired:
             grasp_pos = np.asarray(last_action[POS], dtype=np.float64)
-            box = getattr(cell, "box", None)  # the sim cell's, the real cell's controller's
-            if box is not None:  # where the arm was sent: the cell clips every target into its box
-                grasp_pos = np.clip(grasp_pos, box.low, box.high)  # (an untrained policy's need not be)
+            # the box the cell clips every target into (the sim cell's own, the real cell's
+            # controller's): an untrained policy's target may lie far outside it, and the rehang
+            # is planned from a point the arm can reach. np.clip, not box.clamp: no step limit,
+            # and the cell's clamp report counts only the targets it was sent.
+            box = getattr(cell, "box", None)
+            if box is not None:
+                grasp_pos = np.clip(grasp_pos, box.low, box.high)
             self._rehang(grasp_pos, commanded, applied, video, n_pick, ahead.take(grasp_pos))
         cell.wait_until(cell.now() + cfg.settle_s)
         self._log_applied(cell.get_obs(), applied)
